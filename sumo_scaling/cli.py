@@ -1,0 +1,145 @@
+"""Command line: ``sumo-scaling net | calibrate | run``; a thin layer over the library."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from .errors import InputError
+
+EXIT_INPUT = 2
+
+
+def _parse_columns(text: str | None) -> dict[str, str]:
+    if not text:
+        return {}
+    out = {}
+    for item in text.split(","):
+        field, sep, column = item.partition("=")
+        if not sep or not field.strip() or not column.strip():
+            raise InputError(f"--columns expects FIELD=COLUMN[,FIELD=COLUMN...], got {item!r}")
+        out[field.strip()] = column.strip()
+    return out
+
+
+def _network_arg(path: str) -> Path:
+    from .network import build_network
+
+    p = Path(path)
+    if p.name.endswith((".osm", ".osm.gz", ".osm.xml")):
+        return build_network(p)
+    return p
+
+
+def _cmd_net(args: argparse.Namespace) -> None:
+    from .network import build_network, load_network
+
+    net_file = build_network(args.osm_file, args.output, args.config, force=args.force)
+    net = load_network(net_file)
+    print(f"{net_file}: {net.n_edges} edges, {net.length_m.sum() / 1000:.1f} km, "
+          f"{len(net.arc_from)} connections")
+
+
+def _print_summary(summary: dict, out: Path) -> None:
+    print(f"trips read {summary['n_trips_read']}, used {summary['n_trips_used']} "
+          f"in {summary['n_periods']} periods; route distance within 250 m / 1 km of the "
+          f"recorded: {summary['distance_offset']['within_250m']:.1%} / "
+          f"{summary['distance_offset']['within_1km']:.1%}")
+    print(f"{'method':8} {'':10} {'p50 [min]':>10} {'p95 [min]':>10} {'within 1 s':>11}")
+    for method, res in summary["methods"].items():
+        for kind in ("in_sample", "held_out"):
+            r = res[kind]
+            if r["n"]:
+                print(f"{method:8} {kind:10} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
+                      f"{r['exact_share']:11.2%}")
+    print(f"outputs in {out}")
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> None:
+    from .calibrate import CalibrationConfig, calibrate, write_outputs
+    from .trips import TripFilter
+
+    config = CalibrationConfig(
+        methods=tuple(args.methods.split(",")), period_min=args.period_min, cell_m=args.cell_m,
+        min_speed_kmh=args.min_speed_kmh, folds=args.folds, pool=args.pool, seed=args.seed,
+        jobs=args.jobs, trip_filter=TripFilter(timezone=args.timezone),
+    )
+    cal = calibrate(_network_arg(args.net), args.trips, config, boundary=args.boundary,
+                    columns=_parse_columns(args.columns), progress=not args.quiet)
+    write_outputs(cal, args.out, plots=not args.no_plots)
+    _print_summary(cal.summary, Path(args.out))
+
+
+def _cmd_run(args: argparse.Namespace) -> None:
+    from .scenario import load_scenario, run_scenario
+
+    sc = load_scenario(args.scenario)
+    out = Path(args.out) if args.out else sc.out_dir
+    cal, _ = run_scenario(sc, out, progress=not args.quiet, plots=not args.no_plots)
+    _print_summary(cal.summary, out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sumo-scaling",
+        description="Calibrate SUMO edge travel times per period from recorded taxi trips.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("net", help="import an OSM file with netconvert (cached)")
+    p.add_argument("osm_file")
+    p.add_argument("-o", "--output", help="network file (default: beside the OSM file)")
+    p.add_argument("--config", help="netconvert .netccfg with the import options")
+    p.add_argument("--force", action="store_true", help="rebuild even if cached")
+    p.set_defaults(func=_cmd_net)
+
+    p = sub.add_parser("calibrate", help="fit factors from trips and write weight files")
+    p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
+    p.add_argument("--trips", required=True, nargs="+", help="CSV, CSV.gz or Parquet trip files")
+    p.add_argument("--methods", default="mfm,ssm,asm", help="comma-separated: mfm,ssm,asm")
+    p.add_argument("--period-min", type=float, default=30.0, help="ΔT_scale in minutes")
+    p.add_argument("--cell-m", type=float, default=1000.0, help="fill grid cell size Δs_cell")
+    p.add_argument("--min-speed-kmh", type=float, default=1.609, help="S_min (1 mph)")
+    p.add_argument("--folds", type=int, default=5, help="cross-validation folds (0: none)")
+    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
+    p.add_argument("--pool", choices=("none", "weekdays", "all"), default="none",
+                   help="fold days onto one by time of day")
+    p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
+    p.add_argument("--timezone", default="America/New_York", help="time zone of naive times")
+    p.add_argument("--seed", type=int, default=0, help="seed of the folds")
+    p.add_argument("--jobs", type=int, default=0, help="fit processes (0: one per core)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("run", help="network, calibration and report from a scenario TOML")
+    p.add_argument("scenario")
+    p.add_argument("--out", help="output directory (default: the scenario's)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except InputError as exc:
+        print(f"sumo-scaling: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except OSError as exc:
+        print(f"sumo-scaling: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
+              file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("sumo-scaling: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Match points to nearby network edges (several candidates per point), vectorised with a KD-tree."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .network import Network
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Up to ``k`` candidate edges per point, nearest first; ``edge == -1`` marks an empty slot.
+
+    ``pos_m`` is the position of the point's projection along the edge, in edge-length metres.
+    """
+
+    edge: np.ndarray  # (n, k) int64
+    pos_m: np.ndarray  # (n, k)
+    dist_m: np.ndarray  # (n, k)
+
+    @property
+    def matched(self) -> np.ndarray:
+        return self.edge[:, 0] >= 0
+
+
+class EdgeMatcher:
+    """Nearest-edge search over a network's passenger edges.
+
+    Parameters
+    ----------
+    network
+        The network.
+    piece_m
+        Shapes are cut into pieces of at most this length; the KD-tree holds their midpoints.
+    """
+
+    def __init__(self, network: Network, piece_m: float = 20.0):
+        self.network = network
+        n_pts = np.diff(network.shape_start)
+        seg_edge, a, b = network.segments()
+        seg_len = np.hypot(*(b - a).T)
+        # offset of each segment start along its edge shape
+        cum = np.cumsum(seg_len)
+        first_seg = np.concatenate([[0], np.cumsum(n_pts - 1)[:-1]])
+        edge_cum0 = np.where(n_pts > 1, cum[first_seg] - seg_len[first_seg], 0.0)
+        seg_off = cum - seg_len - np.repeat(edge_cum0, n_pts - 1)
+        shape_len = np.bincount(seg_edge, seg_len, network.n_edges)
+        scale = np.divide(network.length_m, shape_len, out=np.ones(network.n_edges),
+                          where=shape_len > 0)
+        # cut segments into pieces
+        pieces = np.maximum(1, np.ceil(seg_len / piece_m)).astype(np.int64)
+        seg_of = np.repeat(np.arange(len(a)), pieces)
+        k = np.arange(len(seg_of)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+        f0 = k / pieces[seg_of]
+        f1 = (k + 1) / pieces[seg_of]
+        d = b - a
+        self._p0 = a[seg_of] + d[seg_of] * f0[:, None]
+        self._p1 = a[seg_of] + d[seg_of] * f1[:, None]
+        self._off0 = seg_off[seg_of] + seg_len[seg_of] * f0
+        self._edge = seg_edge[seg_of]
+        keep = network.passenger[self._edge]
+        self._p0, self._p1 = self._p0[keep], self._p1[keep]
+        self._off0, self._edge = self._off0[keep], self._edge[keep]
+        self._scale = scale
+        self._half_piece = float(np.max(np.hypot(*(self._p1 - self._p0).T), initial=0)) / 2
+        self._tree = cKDTree((self._p0 + self._p1) / 2)
+
+    def candidates(
+        self, x: np.ndarray, y: np.ndarray, k: int = 4, radius_m: float = 100.0,
+        tolerance_m: float = 30.0, search: int = 32,
+    ) -> Candidates:
+        """Candidate edges of each point.
+
+        Parameters
+        ----------
+        x, y
+            Points in network metres.
+        k
+            Most candidates kept per point.
+        radius_m
+            A point with no edge this close is unmatched.
+        tolerance_m
+            Edges farther than the nearest edge plus this are not candidates.
+        search
+            Shape pieces examined per point.
+        """
+        pts = np.column_stack([x, y])
+        n = len(pts)
+        search = min(search, len(self._edge))
+        _, idx = self._tree.query(pts, k=search, distance_upper_bound=radius_m + self._half_piece)
+        idx = idx.reshape(n, search)
+        valid = idx < len(self._edge)
+        idx = np.where(valid, idx, 0)
+        p0, p1 = self._p0[idx], self._p1[idx]
+        d = p1 - p0
+        dd = np.einsum("nkj,nkj->nk", d, d)
+        t = np.clip(np.einsum("nkj,nkj->nk", pts[:, None, :] - p0, d)
+                    / np.where(dd > 0, dd, 1), 0.0, 1.0)
+        proj = p0 + d * t[..., None]
+        dist = np.hypot(*(pts[:, None, :] - proj).transpose(2, 0, 1))
+        dist = np.where(valid & (dist <= radius_m), dist, np.inf)
+        edge = self._edge[idx]
+        pos = (self._off0[idx] + np.sqrt(dd) * t) * self._scale[edge]
+        pos = np.minimum(pos, self.network.length_m[edge])
+        # one entry per (point, edge): its nearest piece
+        row = np.repeat(np.arange(n), search)
+        e, dist_f, pos_f = edge.ravel(), dist.ravel(), pos.ravel()
+        order = np.lexsort((dist_f, e, row))
+        row, e, dist_f, pos_f = row[order], e[order], dist_f[order], pos_f[order]
+        first = np.ones(len(row), bool)
+        first[1:] = (row[1:] != row[:-1]) | (e[1:] != e[:-1])
+        row, e, dist_f, pos_f = row[first], e[first], dist_f[first], pos_f[first]
+        order = np.lexsort((e, dist_f, row))
+        row, e, dist_f, pos_f = row[order], e[order], dist_f[order], pos_f[order]
+        rank = np.arange(len(row)) - np.searchsorted(row, row, side="left")
+        nearest = np.full(n, np.inf)
+        np.minimum.at(nearest, row, dist_f)
+        keep = (rank < k) & np.isfinite(dist_f) & (dist_f <= nearest[row] + tolerance_m)
+        out_e = np.full((n, k), -1, np.int64)
+        out_p = np.zeros((n, k))
+        out_d = np.full((n, k), np.inf)
+        out_e[row[keep], rank[keep]] = e[keep]
+        out_p[row[keep], rank[keep]] = pos_f[keep]
+        out_d[row[keep], rank[keep]] = dist_f[keep]
+        return Candidates(out_e, out_p, out_d)

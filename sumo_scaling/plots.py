@@ -1,0 +1,132 @@
+"""PNG figures of a calibration: error ranges (paper Fig. 3), distances (Fig. 2), maps (Fig. 4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .errors import write_atomic
+
+if TYPE_CHECKING:
+    from .calibrate import Calibration
+
+#: Upper bounds (seconds) of the absolute-error ranges of the error-range histogram.
+ERROR_RANGES_S = (1, 60, 120, 300, 600, np.inf)
+ERROR_LABELS = ("≤1 s", "1 s–1 min", "1–2 min", "2–5 min", "5–10 min", ">10 min")
+
+
+def _figure(*args, **kw):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(*args, **kw)
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    def write(tmp: Path) -> None:
+        fig.savefig(tmp, format="png", dpi=110, metadata={"Software": None})
+
+    write_atomic(path, write)
+    plt.close(fig)
+    return path
+
+
+def error_shares(error_s: np.ndarray) -> np.ndarray:
+    """Share of trips in each of :data:`ERROR_RANGES_S`."""
+    err = np.abs(error_s[np.isfinite(error_s)])
+    edges = np.concatenate([[-np.inf], ERROR_RANGES_S])
+    counts = np.histogram(err, bins=edges)[0]
+    return counts / max(len(err), 1)
+
+
+def plot_error_ranges(cal: Calibration, path: Path) -> Path:
+    """Grouped bars: share of trips per absolute-error range, per method, in sample and held out."""
+    dur = cal.trips.duration_s.to_numpy()
+    kinds = ["in_sample"] + (["held_out"] if cal.config.folds else [])
+    fig, axes = _figure(1, len(kinds), figsize=(6.5 * len(kinds), 4.2), squeeze=False)
+    methods = list(cal.config.methods)
+    width = 0.8 / len(methods)
+    for ax, kind in zip(axes[0], kinds):
+        for i, m in enumerate(methods):
+            shares = error_shares(cal.trips[f"{m}_{kind}_s"].to_numpy() - dur)
+            ax.bar(np.arange(len(ERROR_LABELS)) + (i - (len(methods) - 1) / 2) * width,
+                   100 * shares, width, label=m.upper())
+        ax.set_xticks(np.arange(len(ERROR_LABELS)), ERROR_LABELS, rotation=20)
+        ax.set_ylabel("trips [%]")
+        ax.set_title(f"absolute trip-time error, {kind.replace('_', '-')}")
+        ax.legend()
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_distances(cal: Calibration, path: Path) -> Path:
+    """Recorded against network route distance of every used trip."""
+    rec = cal.trips.distance_m.to_numpy() / 1000
+    net = cal.trips.network_distance_m.to_numpy() / 1000
+    fig, ax = _figure(figsize=(5.5, 5))
+    hb = ax.hexbin(rec, net, gridsize=60, bins="log", mincnt=1, cmap="viridis")
+    top = float(np.percentile(np.concatenate([rec, net]), 99.5)) if len(rec) else 1.0
+    ax.plot([0, top], [0, top], color="red", lw=1, label="equal")
+    ax.set_xlim(0, top)
+    ax.set_ylim(0, top)
+    ax.set_xlabel("recorded distance [km]")
+    ax.set_ylabel("network route distance [km]")
+    off = np.abs(net - rec)
+    ax.set_title(f"within 250 m: {np.mean(off <= 0.25):.1%}, within 1 km: {np.mean(off <= 1):.1%}")
+    fig.colorbar(hb, ax=ax, label="trips")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_period_map(cal: Calibration, method: str, period: int, path: Path) -> Path:
+    """Four maps of one period: free-flow speed, observed edges, factors and scaled speed."""
+    from matplotlib.collections import LineCollection
+
+    net = cal.network
+    segs = [net.shape_xy[a:b] for a, b in zip(net.shape_start[:-1], net.shape_start[1:])]
+    free_kmh = net.speed_mps * 3.6
+    x = cal.factors[method][period]
+    obs = cal.observed[period]
+    panels = [
+        ("free-flow speed [km/h]", free_kmh, "viridis", None),
+        ("observed edges", obs.astype(float), "coolwarm", (0, 1)),
+        (f"{method.upper()} factor", x, "magma_r", (1, float(np.percentile(x, 98)))),
+        (f"{method.upper()} speed [km/h]", free_kmh / x, "viridis", None),
+    ]
+    fig, axes = _figure(1, 4, figsize=(16, 7.5))
+    for ax, (title, values, cmap, lim) in zip(axes, panels):
+        lc = LineCollection(segs, array=values, cmap=cmap, linewidths=0.8)
+        if lim is not None:
+            lc.set_clim(*lim)
+        ax.add_collection(lc)
+        ax.autoscale()
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(title)
+        fig.colorbar(lc, ax=ax, shrink=0.6)
+    h, m = divmod(int(cal.begin_s[period]) // 60, 60)
+    fig.suptitle(f"period beginning {h:02d}:{m:02d} ({int(obs.sum())} observed edges)")
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return _save(fig, path)
+
+
+def plot_all(cal: Calibration, out: Path) -> dict[str, Path]:
+    """All figures of a calibration; the map shows the period with the most trips."""
+    written = {
+        "plot_errors": plot_error_ranges(cal, out / "error_ranges.png"),
+        "plot_distances": plot_distances(cal, out / "distances.png"),
+    }
+    busiest = int(np.bincount(cal.trips.period.to_numpy()).argmax())
+    method = next((m for m in ("ssm", "asm", "mfm") if m in cal.config.methods),
+                  cal.config.methods[0])
+    written["plot_map"] = plot_period_map(cal, method, busiest, out / f"map_{method}.png")
+    return written

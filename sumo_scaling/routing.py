@@ -1,0 +1,215 @@
+"""Shortest-distance routing of many trips at once on the network's edge graph.
+
+Nodes of the graph are edges; an arc u -> v is a connection, weighted by the junction lanes it crosses
+plus the length of v. One Dijkstra tree (``scipy.sparse.csgraph``) is grown per distinct origin edge,
+in blocks of origins. Distances include the junction lanes, as libsumo's ``findRoute`` length does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from .matching import Candidates
+from .network import Network
+
+
+@dataclass(frozen=True)
+class Routes:
+    """The chosen route of every trip (``ok`` false: no candidate pair is connected).
+
+    Route ``i`` traverses ``edges[ptr[i]:ptr[i+1]]`` in order, each for the fraction ``frac`` of its
+    length (partial first and last edges). ``distance_m`` is the route length from the pickup
+    position to the drop-off position, junctions included.
+    """
+
+    ok: np.ndarray
+    origin: np.ndarray
+    origin_pos_m: np.ndarray
+    destination: np.ndarray
+    destination_pos_m: np.ndarray
+    distance_m: np.ndarray
+    ptr: np.ndarray
+    edges: np.ndarray
+    frac: np.ndarray
+
+    def matrix(self, n_edges: int, rows: np.ndarray | None = None) -> sp.csr_matrix:
+        """Sparse (routes x edges) matrix of traversed edge fractions."""
+        m = sp.csr_matrix((self.frac, self.edges, self.ptr), shape=(len(self.ptr) - 1, n_edges))
+        return m if rows is None else m[rows]
+
+
+class Router:
+    """Batched shortest-distance router over a :class:`Network`'s passenger edges."""
+
+    def __init__(self, network: Network):
+        self.network = network
+        n = network.n_edges
+        w = network.arc_via_length_m + network.length_m[network.arc_to]
+        self.graph = sp.csr_matrix(
+            (np.maximum(w, 1e-6), (network.arc_from, network.arc_to)), shape=(n, n)
+        )
+        self._into = sp.csr_matrix(  # arcs grouped by their head
+            (np.maximum(w, 1e-6), (network.arc_to, network.arc_from)), shape=(n, n)
+        )
+
+    def distances(self, sources: np.ndarray, with_predecessors: bool = False):
+        """Dijkstra from each source edge: distance to the end of every edge (source excluded)."""
+        return dijkstra(self.graph, indices=sources, return_predecessors=with_predecessors)
+
+    def _cycle(self, dist: np.ndarray, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shortest way from each source edge back onto itself: length and last edge before it."""
+        into = self._into[sources]
+        rows = np.repeat(np.arange(len(sources)), np.diff(into.indptr))
+        total = dist[rows, into.indices] + into.data
+        best = np.full(len(sources), np.inf)
+        np.minimum.at(best, rows, total)
+        pred = np.full(len(sources), -1, np.int64)
+        hit = total <= best[rows]
+        pred[rows[hit]] = into.indices[hit]
+        return best, pred
+
+    def _pair_distance(self, dist, cyc, row, o, po, d, pd_):
+        """Route length between positions ``po`` on ``o`` and ``pd_`` on ``d``."""
+        length = self.network.length_m
+        net = length[o] - po + dist[row, d] - (length[d] - pd_)
+        same = o == d
+        fwd = same & (pd_ >= po)
+        net = np.where(fwd, pd_ - po, net)
+        loop = same & ~fwd
+        return np.where(loop, length[o] - po + cyc[row] - (length[o] - pd_), net)
+
+    def route(
+        self, origins: Candidates, destinations: Candidates, target_m: np.ndarray | None = None,
+        block: int = 256, progress: bool = False,
+    ) -> Routes:
+        """Choose a candidate pair per trip and its shortest-distance route.
+
+        Parameters
+        ----------
+        origins, destinations
+            Candidate edges of pickups and drop-offs (same number of rows).
+        target_m
+            Recorded trip distances: the pair whose route is closest to it is chosen; without it
+            (or where it is not finite) the shortest route.
+        block
+            Dijkstra sources per block (memory: ``block * n_edges * 12`` bytes).
+        """
+        n, k = origins.edge.shape
+        kd = destinations.edge.shape[1]
+        target = np.full(n, np.nan) if target_m is None else np.asarray(target_m, float)
+        # all candidate pairs, flattened
+        ti = np.repeat(np.arange(n), k * kd)
+        oi = np.tile(np.repeat(np.arange(k), kd), n)
+        di = np.tile(np.arange(kd), n * k)
+        o = origins.edge[ti, oi]
+        d = destinations.edge[ti, di]
+        valid = (o >= 0) & (d >= 0)
+        ti, oi, di, o, d = ti[valid], oi[valid], di[valid], o[valid], d[valid]
+        po = origins.pos_m[ti, oi]
+        pd_ = destinations.pos_m[ti, di]
+        net = np.full(len(ti), np.inf)
+        sources = np.unique(o)
+        bar = _bar(progress, 2 * len(sources), "route")
+        for lo in range(0, len(sources), block):
+            src = sources[lo:lo + block]
+            dist = self.distances(src)
+            cyc, _ = self._cycle(dist, src)
+            sel = np.flatnonzero((o >= src[0]) & (o <= src[-1]))
+            row = np.searchsorted(src, o[sel])
+            net[sel] = self._pair_distance(dist, cyc, row, o[sel], po[sel], d[sel], pd_[sel])
+            _tick(bar, len(src))
+        # choose per trip: finite, closest to target (shortest where no target)
+        t = target[ti]
+        score = np.where(np.isfinite(t), np.abs(net - t), net)
+        score = np.where(np.isfinite(net), score, np.inf)
+        order = np.lexsort((net, score, ti))
+        first = np.ones(len(order), bool)
+        first[1:] = ti[order][1:] != ti[order][:-1]
+        best = order[first]
+        best = best[np.isfinite(score[best])]
+        ok = np.zeros(n, bool)
+        ok[ti[best]] = True
+        chosen_o = np.full(n, -1, np.int64)
+        chosen_d = np.full(n, -1, np.int64)
+        chosen_po = np.zeros(n)
+        chosen_pd = np.zeros(n)
+        dist_m = np.full(n, np.nan)
+        chosen_o[ti[best]], chosen_d[ti[best]] = o[best], d[best]
+        chosen_po[ti[best]], chosen_pd[ti[best]] = po[best], pd_[best]
+        dist_m[ti[best]] = net[best]
+        ptr, edges, frac = self._paths(chosen_o, chosen_po, chosen_d, chosen_pd, ok, block, bar)
+        if bar is not None:
+            bar.close()
+        return Routes(ok, chosen_o, chosen_po, chosen_d, chosen_pd, dist_m, ptr, edges, frac)
+
+    def _paths(self, o, po, d, pd_, ok, block, bar):
+        """Edge sequences of the chosen pairs, from the Dijkstra predecessor trees."""
+        length = self.network.length_m
+        n = len(o)
+        trip_parts, edge_parts, step_parts = [], [], []
+        sources = np.unique(o[ok])
+        for lo in range(0, len(sources), block):
+            src = sources[lo:lo + block]
+            dist, pred = self.distances(src, with_predecessors=True)
+            _, cyc_pred = self._cycle(dist, src)
+            trips = np.flatnonzero(ok & (o >= src[0]) & (o <= src[-1]))
+            row = np.searchsorted(src, o[trips])
+            same = o[trips] == d[trips]
+            loop = same & (pd_[trips] < po[trips])
+            single = same & ~loop
+            # walk back from the destination (for a loop: from the edge before re-entering o)
+            cur = np.where(loop, cyc_pred[row], d[trips])
+            cur = np.where(single, -1, cur)
+            step = np.zeros(len(trips), np.int64)
+            # the last edge of a loop is o itself, the first edge is o in all cases
+            tail = loop
+            trip_parts.append(trips[tail])
+            edge_parts.append(o[trips[tail]])
+            step_parts.append(np.full(tail.sum(), 1 << 40))
+            active = cur >= 0
+            active &= ~((cur == o[trips]) & ~loop)
+            while active.any():
+                idx = np.flatnonzero(active)
+                trip_parts.append(trips[idx])
+                edge_parts.append(cur[idx])
+                step_parts.append(-step[idx])
+                step[idx] += 1
+                cur[idx] = pred[row[idx], cur[idx]]
+                active[idx] = (cur[idx] >= 0) & (cur[idx] != o[trips[idx]])
+            trip_parts.append(trips)
+            edge_parts.append(o[trips])
+            step_parts.append(np.full(len(trips), -(1 << 40)))
+            _tick(bar, len(src))
+        tr = np.concatenate(trip_parts) if trip_parts else np.zeros(0, np.int64)
+        ed = np.concatenate(edge_parts) if edge_parts else np.zeros(0, np.int64)
+        st = np.concatenate(step_parts) if step_parts else np.zeros(0, np.int64)
+        order = np.lexsort((st, tr))
+        tr, ed = tr[order], ed[order]
+        ptr = np.concatenate([[0], np.cumsum(np.bincount(tr, minlength=n))]).astype(np.int64)
+        frac = np.ones(len(ed))
+        has = ptr[1:] > ptr[:-1]
+        first_i = ptr[:-1][has]
+        last_i = ptr[1:][has] - 1
+        tid = np.flatnonzero(has)
+        lo_ = length[o[tid]]
+        ld_ = length[d[tid]]
+        frac[first_i] = (lo_ - po[tid]) / lo_
+        frac[last_i] = np.where(first_i == last_i, (pd_[tid] - po[tid]) / lo_, pd_[tid] / ld_)
+        return ptr, ed, np.clip(frac, 0.0, 1.0)
+
+
+def _bar(progress: bool, total: int, desc: str):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=" origins", leave=False)
+
+
+def _tick(bar, n: int) -> None:
+    if bar is not None:
+        bar.update(n)

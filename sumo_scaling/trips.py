@@ -1,0 +1,275 @@
+"""Read recorded taxi trips (CSV, CSV.gz, Parquet) in chunks and clean them.
+
+Every dropped row is counted under one reason, the first that applies, in this order:
+``missing_or_unparsable``, ``zero_coordinates``, ``invalid_local_time``, ``dropoff_not_after_pickup``,
+``speed_out_of_range`` (recorded distance / duration outside the speed range), ``outside_network_area``,
+``outside_boundary``. Matching and routing add ``unmatched``, ``unroutable`` and
+``path_speed_above_max`` (see :mod:`sumo_scaling.matching` and :mod:`sumo_scaling.routing`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+from matplotlib.path import Path as MplPath
+
+from .errors import InputError, require_file
+from .network import Network
+
+MPH_TO_MPS = 0.44704
+MILE_M = 1609.344
+
+#: Standard field -> column name in the 2016 TLC yellow-taxi files.
+TLC_2016_COLUMNS: dict[str, str] = {
+    "pickup_time": "tpep_pickup_datetime",
+    "dropoff_time": "tpep_dropoff_datetime",
+    "distance_mi": "trip_distance",
+    "pickup_lon": "pickup_longitude",
+    "pickup_lat": "pickup_latitude",
+    "dropoff_lon": "dropoff_longitude",
+    "dropoff_lat": "dropoff_latitude",
+}
+REASONS_READ = (
+    "missing_or_unparsable", "zero_coordinates", "invalid_local_time", "dropoff_not_after_pickup",
+    "speed_out_of_range", "outside_network_area", "outside_boundary",
+)
+
+
+@dataclass(frozen=True)
+class TripFilter:
+    """Cleaning rules (the paper's: recorded speed within 1-55 mph, path speed at most 55 mph)."""
+
+    min_speed_mph: float = 1.0
+    max_speed_mph: float = 55.0
+    max_path_speed_mph: float = 55.0
+    timezone: str = "America/New_York"
+    area_margin_m: float = 500.0
+
+
+def load_boundary(path: str | Path) -> list[np.ndarray]:
+    """Rings (lon/lat arrays) of the polygons in a GeoJSON file (Polygon, MultiPolygon, collections)."""
+    path = require_file(path, "boundary file")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path} is not valid GeoJSON: {exc}") from None
+    rings: list[np.ndarray] = []
+
+    def visit(obj: Mapping) -> None:
+        kind = obj.get("type")
+        if kind == "FeatureCollection":
+            for f in obj.get("features", []):
+                visit(f)
+        elif kind == "Feature":
+            visit(obj.get("geometry") or {})
+        elif kind == "GeometryCollection":
+            for g in obj.get("geometries", []):
+                visit(g)
+        elif kind == "Polygon":
+            rings.extend(np.asarray(r, float)[:, :2] for r in obj["coordinates"])
+        elif kind == "MultiPolygon":
+            for poly in obj["coordinates"]:
+                rings.extend(np.asarray(r, float)[:, :2] for r in poly)
+
+    visit(doc)
+    if not rings:
+        raise InputError(f"{path} holds no Polygon or MultiPolygon")
+    return rings
+
+
+def inside_rings(rings: Sequence[np.ndarray], lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+    """Even-odd point-in-polygon test over all rings (holes and islands alike)."""
+    pts = np.column_stack([lon, lat])
+    inside = np.zeros(len(pts), bool)
+    for ring in rings:
+        inside ^= MplPath(ring).contains_points(pts)
+    return inside
+
+
+def _batches(path: Path, needed: list[str], block_bytes: int) -> Iterator[pa.RecordBatch]:
+    name = path.name.lower()
+    if name.endswith(".parquet") or name.endswith(".pq"):
+        try:
+            pf = pq.ParquetFile(path)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise InputError(f"{path} is not a readable Parquet file: {exc}") from None
+        missing = [c for c in needed if c not in pf.schema_arrow.names]
+        if missing:
+            raise InputError(f"{path}: missing column(s) {missing}; it has {pf.schema_arrow.names}")
+        yield from pf.iter_batches(batch_size=500_000, columns=needed)
+        return
+    stream = pa.input_stream(str(path), compression="detect")
+    try:
+        reader = pacsv.open_csv(
+            stream,
+            read_options=pacsv.ReadOptions(block_size=block_bytes),
+            parse_options=pacsv.ParseOptions(invalid_row_handler=lambda row: "skip"),
+            convert_options=pacsv.ConvertOptions(
+                include_columns=needed, column_types={c: pa.string() for c in needed},
+                include_missing_columns=False,
+            ),
+        )
+    except pa.ArrowInvalid as exc:
+        msg = str(exc)
+        if "include_columns" in msg or "not found" in msg.lower():
+            header = pacsv.open_csv(pa.input_stream(str(path), compression="detect")).schema.names
+            missing = [c for c in needed if c not in header]
+            raise InputError(f"{path}: missing column(s) {missing}; it has {header}") from None
+        if "Empty CSV" in msg:
+            raise InputError(f"{path} is empty") from None
+        raise InputError(f"{path} is not a readable CSV file: {msg}") from None
+    try:
+        yield from reader
+    except pa.ArrowInvalid as exc:
+        raise InputError(f"{path}: unreadable CSV content: {exc}") from None
+
+
+def _parse_times(values: pd.Series) -> pd.Series:
+    if pd.api.types.is_datetime64_any_dtype(values):
+        return values
+    return pd.to_datetime(values.astype("string").str.strip(), format="ISO8601", errors="coerce")
+
+
+def _as_local(t: pd.Series, tz: str) -> pd.Series:
+    """Naive times are taken as wall-clock time in ``tz`` (NaT where that time does not exist)."""
+    if getattr(t.dt, "tz", None) is None:
+        return t.dt.tz_localize(tz, ambiguous="NaT", nonexistent="NaT")
+    return t.dt.tz_convert(tz)
+
+
+def _clean_chunk(
+    df: pd.DataFrame, network: Network, rings: Sequence[np.ndarray] | None, flt: TripFilter,
+    dropped: Counter,
+) -> pd.DataFrame:
+    num = {k: pd.to_numeric(df[k], errors="coerce").to_numpy(float)
+           for k in ("distance_mi", "pickup_lon", "pickup_lat", "dropoff_lon", "dropoff_lat")}
+    pick = _parse_times(df["pickup_time"])
+    drop = _parse_times(df["dropoff_time"])
+    keep = np.ones(len(df), bool)
+
+    def reject(mask: np.ndarray, reason: str) -> None:
+        nonlocal keep
+        hit = keep & mask
+        dropped[reason] += int(hit.sum())
+        keep &= ~mask
+
+    coords = np.column_stack([num["pickup_lon"], num["pickup_lat"],
+                              num["dropoff_lon"], num["dropoff_lat"]])
+    reject(pick.isna().to_numpy() | drop.isna().to_numpy() | ~np.isfinite(coords).all(axis=1)
+           | ~np.isfinite(num["distance_mi"]) | (num["distance_mi"] < 0), "missing_or_unparsable")
+    reject((np.abs(coords) < 1e-6).any(axis=1) | (np.abs(coords[:, [1, 3]]) > 90).any(axis=1)
+           | (np.abs(coords[:, [0, 2]]) > 180).any(axis=1), "zero_coordinates")
+    local_p = _as_local(pick, flt.timezone)
+    local_d = _as_local(drop, flt.timezone)
+    reject(local_p.isna().to_numpy() | local_d.isna().to_numpy(), "invalid_local_time")
+    utc_p = local_p.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy("datetime64[s]")
+    utc_d = local_d.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy("datetime64[s]")
+    duration_s = (utc_d - utc_p).astype("timedelta64[s]").astype(float)
+    reject(~(duration_s > 0), "dropoff_not_after_pickup")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        speed_mph = num["distance_mi"] / (duration_s / 3600.0)
+    reject(~((speed_mph >= flt.min_speed_mph) & (speed_mph <= flt.max_speed_mph)),
+           "speed_out_of_range")
+    px, py = network.lonlat_to_xy(np.where(keep, coords[:, 0], 0), np.where(keep, coords[:, 1], 0))
+    dx, dy = network.lonlat_to_xy(np.where(keep, coords[:, 2], 0), np.where(keep, coords[:, 3], 0))
+    x0, y0, x1, y1 = network.conv_boundary
+    m = flt.area_margin_m
+    inside_box = ((px >= x0 - m) & (px <= x1 + m) & (py >= y0 - m) & (py <= y1 + m)
+                  & (dx >= x0 - m) & (dx <= x1 + m) & (dy >= y0 - m) & (dy <= y1 + m))
+    reject(~inside_box, "outside_network_area")
+    if rings is not None:
+        idx = np.flatnonzero(keep)
+        ok = inside_rings(rings, coords[idx, 0], coords[idx, 1]) & \
+            inside_rings(rings, coords[idx, 2], coords[idx, 3])
+        mask = np.zeros(len(df), bool)
+        mask[idx[~ok]] = True
+        reject(mask, "outside_boundary")
+    out = pd.DataFrame({
+        "source_row": df["source_row"].to_numpy()[keep],
+        "pickup_time": local_p[keep].dt.tz_localize(None).to_numpy("datetime64[s]"),
+        "pickup_utc": utc_p[keep],
+        "duration_s": duration_s[keep],
+        "distance_m": num["distance_mi"][keep] * MILE_M,
+        "pickup_lon": coords[keep, 0], "pickup_lat": coords[keep, 1],
+        "dropoff_lon": coords[keep, 2], "dropoff_lat": coords[keep, 3],
+        "pickup_x": px[keep], "pickup_y": py[keep], "dropoff_x": dx[keep], "dropoff_y": dy[keep],
+    })
+    return out
+
+
+def read_trips(
+    paths: str | Path | Sequence[str | Path],
+    network: Network,
+    boundary: str | Path | None = None,
+    columns: Mapping[str, str] | None = None,
+    trip_filter: TripFilter = TripFilter(),
+    block_bytes: int = 1 << 24,
+    progress: bool = False,
+) -> tuple[pd.DataFrame, Counter]:
+    """Stream trip files chunk by chunk and return the cleaned trips and the drop counts.
+
+    Parameters
+    ----------
+    paths
+        One or several CSV (plain or .gz) or Parquet files.
+    network
+        The network the trips are placed on (its projection and extent).
+    boundary
+        Optional GeoJSON polygon; trips must start and end inside it.
+    columns
+        Standard field -> column name, overriding :data:`TLC_2016_COLUMNS` for other layouts.
+    trip_filter
+        Speed limits and time zone.
+
+    Returns
+    -------
+    trips, dropped
+        ``trips`` has one row per kept trip (local pickup time, duration_s, distance_m, coordinates
+        in degrees and network metres, ``source_row`` = file index * 1e10 + data row); ``dropped``
+        counts rows per reason, ``dropped.total()`` + len(trips) = rows read.
+    """
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    mapping = dict(TLC_2016_COLUMNS)
+    unknown = set(columns or {}) - set(mapping)
+    if unknown:
+        raise InputError(f"unknown trip field(s) {sorted(unknown)}; fields are {sorted(mapping)}")
+    mapping.update(columns or {})
+    rings = load_boundary(boundary) if boundary is not None else None
+    dropped: Counter = Counter({r: 0 for r in REASONS_READ})
+    parts: list[pd.DataFrame] = []
+    n_read = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="read trips", unit=" rows", leave=False)
+    for k, path in enumerate(paths):
+        path = require_file(path, "trip file")
+        needed = list(dict.fromkeys(mapping.values()))
+        row0 = 0
+        for batch in _batches(path, needed, block_bytes):
+            raw = batch.to_pandas()
+            df = pd.DataFrame({field: raw[col] for field, col in mapping.items()})
+            df["source_row"] = k * 10**10 + row0 + np.arange(len(df), dtype=np.int64)
+            row0 += len(df)
+            parts.append(_clean_chunk(df, network, rings, trip_filter, dropped))
+            if bar is not None:
+                bar.update(len(df))
+        if row0 == 0:
+            raise InputError(f"{path} holds no trip rows")
+        n_read += row0
+    if bar is not None:
+        bar.close()
+    trips = pd.concat(parts, ignore_index=True)
+    trips.attrs["n_read"] = n_read
+    return trips, dropped
