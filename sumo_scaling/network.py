@@ -252,8 +252,9 @@ def load_network(net_file: str | Path) -> Network:
                     eid = el.get("id")
                     lanes = el.findall("lane")
                     if el.get("function") == "internal":
+                        # SUMO's router charges an internal edge its first lane's length
                         for ln in lanes:
-                            internal_len[ln.get("id")] = float(ln.get("length"))
+                            internal_len[ln.get("id")] = float(lanes[0].get("length"))
                     elif el.get("function") in (None, "normal") and lanes:
                         ids.append(eid)
                         types.append(el.get("type", ""))

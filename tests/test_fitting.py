@@ -1,0 +1,93 @@
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from synthetic import make_trips
+
+from sumo_scaling.calibrate import CalibrationConfig, calibrate
+from sumo_scaling.fitting import Fit, fill, fit_edges, upper_bounds
+from sumo_scaling.network import load_network
+
+
+def _calibrate(grid_net, tmp_path, factor, n, folds=0, seed=0, noise=0.0, **kw):
+    trips, net = make_trips(grid_net, factor, n, seed=seed, noise_sd=noise)
+    path = tmp_path / f"trips_{seed}.csv"
+    trips.to_csv(path, index=False)
+    cfg = CalibrationConfig(folds=folds, jobs=1, cell_m=kw.pop("cell_m", 400.0), **kw)
+    return calibrate(net, path, cfg), net
+
+
+def test_mfm_returns_the_true_global_factor(grid_net, tmp_path):
+    net = load_network(grid_net)
+    cal, _ = _calibrate(grid_net, tmp_path, np.full(net.n_edges, 1.7), 200, methods=("mfm",))
+    np.testing.assert_allclose(cal.factors["mfm"], 1.7, rtol=0.01)
+
+
+@pytest.mark.parametrize("method", ["ssm", "asm"])
+def test_ssm_asm_recover_observed_edge_times(grid_net, tmp_path, method):
+    net = load_network(grid_net)
+    true = np.random.default_rng(7).uniform(1.0, 3.0, net.n_edges)
+    cal, _ = _calibrate(grid_net, tmp_path, true, 900, methods=(method,))
+    obs = cal.observed[0]
+    assert obs.mean() > 0.9
+    rel = np.abs(cal.factors[method][0][obs] - true[obs]) / true[obs]
+    assert np.median(rel) < 0.05
+
+
+def test_ssm_asm_beat_mfm_held_out_when_factors_vary_by_region(grid_net, tmp_path):
+    net = load_network(grid_net)
+    east = net.centroid_xy[:, 0] > 500
+    true = np.where(east, 3.0, 1.2)
+    cal, _ = _calibrate(grid_net, tmp_path, true, 500, folds=5, noise=0.05)
+    held = {m: cal.summary["methods"][m]["held_out"]["p50_s"] for m in ("mfm", "ssm", "asm")}
+    assert held["ssm"] < 0.7 * held["mfm"]
+    assert held["asm"] < 0.7 * held["mfm"]
+    assert cal.summary["methods"]["mfm"]["held_out"]["n"] == len(cal.trips)
+
+
+def test_every_output_factor_respects_the_bounds(grid_net, tmp_path):
+    net = load_network(grid_net)
+    true = np.random.default_rng(1).uniform(1.0, 40.0, net.n_edges)  # some beyond S_min
+    cal, _ = _calibrate(grid_net, tmp_path, true, 150, folds=2, min_speed_kmh=5.0)
+    upper = upper_bounds(net.speed_mps, 5.0 / 3.6)
+    for m, x in cal.factors.items():
+        assert np.all(x >= 1.0 - 1e-9), m
+        assert np.all(x <= upper + 1e-9), m
+        tt = cal.traveltime_s(m)
+        assert np.all(tt <= net.length_m / (5.0 / 3.6) + 1e-6)
+
+
+def test_fill_rules_hand_checked():
+    # edges x cells: cells A, B, C
+    cells = sp.csr_matrix(np.array([
+        [1, 0, 0],  # e0 observed, x=2, in A
+        [1, 1, 0],  # e1 observed, x=4, in A and B: keeps its own factor
+        [1, 0, 0],  # e2 unobserved in A -> mean(A) = 3
+        [1, 1, 0],  # e3 unobserved in A and B -> mean(3, 4) = 3.5
+        [0, 0, 1],  # e4 unobserved in C, which has no observed edge -> mean of all = 3
+        [0, 1, 1],  # e5 unobserved in B and C -> B only = 4
+    ], float))
+    fit = Fit(np.array([2.0, 4.0, np.nan, np.nan, np.nan, np.nan]),
+              np.array([True, True, False, False, False, False]))
+    out = fill(fit, cells, np.full(6, 100.0))
+    np.testing.assert_allclose(out.factor, [2.0, 4.0, 3.0, 3.5, 3.0, 4.0])
+    np.testing.assert_array_equal(out.observed, fit.observed)
+    # the upper bound applies to filled edges too
+    capped = fill(fit, cells, np.array([100, 100, 2.5, 100, 100, 100.0]))
+    assert capped.factor[2] == 2.5
+
+
+@pytest.mark.parametrize("method,solvers", [("ssm", ("clarabel", "cvxpy")),
+                                            ("asm", ("highs", "cvxpy"))])
+def test_solvers_agree_on_the_objective(method, solvers):
+    rng = np.random.default_rng(0)
+    a = sp.random(60, 40, density=0.15, random_state=1, format="csr")
+    a.data[:] = 1.0
+    free = rng.uniform(5, 20, 40)
+    t = a @ (free * rng.uniform(1, 3, 40)) + rng.normal(0, 2, 60)
+    upper = np.full(40, 5.0)
+    losses = []
+    for s in solvers:
+        x = fit_edges(method, a, t, free, upper, s).factor
+        r = a @ (np.nan_to_num(x, nan=1.0) * free) - t
+        losses.append(np.sum(r**2) if method == "ssm" else np.sum(np.abs(r)))
+    np.testing.assert_allclose(losses[0], losses[1], rtol=1e-4)

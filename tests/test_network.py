@@ -1,0 +1,62 @@
+import subprocess
+
+import numpy as np
+import pytest
+
+from sumo_scaling.errors import InputError
+from sumo_scaling.network import build_network, load_network, sumo_binary
+
+
+def test_build_west_oakland_and_cache(root, tmp_path):
+    osm = root / "nets" / "west-oakland" / "west-oakland.osm.gz"
+    net_file = build_network(osm, tmp_path / "wo.net.xml.gz")
+    stamp = net_file.stat().st_mtime_ns
+    assert build_network(osm, tmp_path / "wo.net.xml.gz") == net_file
+    assert net_file.stat().st_mtime_ns == stamp, "unchanged inputs must reuse the cached network"
+    cfg = tmp_path / "changed.netccfg"
+    cfg.write_text((root / "nets" / "west-oakland" / "netconvert.netccfg").read_text()
+                   .replace('<geometry.remove value="true"/>', ""))
+    build_network(osm, tmp_path / "wo.net.xml.gz", cfg)
+    assert net_file.stat().st_mtime_ns != stamp, "changed options must rebuild"
+    net = load_network(net_file)
+    assert net.n_edges > 20
+    assert np.all(net.length_m > 0) and np.all(net.speed_mps > 0)
+    assert net.passenger.all()
+    assert len(net.arc_from) > net.n_edges / 2
+    assert np.all(net.arc_via_length_m >= 0)
+
+
+def test_lonlat_round_trip(midtown_net):
+    net = load_network(midtown_net)
+    x, y = net.lonlat_to_xy([-73.985, -73.99], [40.748, 40.75])
+    lon, lat = net.xy_to_lonlat(x, y)
+    np.testing.assert_allclose(lon, [-73.985, -73.99], atol=1e-9)
+    np.testing.assert_allclose(lat, [40.748, 40.75], atol=1e-9)
+    x0, y0, x1, y1 = net.conv_boundary
+    assert np.all((x > x0) & (x < x1) & (y > y0) & (y < y1))
+
+
+def test_edge_cells_cover_shapes(grid_net):
+    net = load_network(grid_net)
+    cells, ij = net.edge_cells(250.0)
+    # a 200 m block edge lies in one or two 250 m cells, never none
+    per_edge = np.asarray(cells.sum(axis=1)).ravel()
+    assert per_edge.min() >= 1 and per_edge.max() <= 3
+    assert cells.shape == (net.n_edges, len(ij))
+
+
+def test_network_without_projection_is_rejected(tmp_path):
+    raw = tmp_path / "plain.net.xml"
+    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "-o", str(raw)],
+                   check=True, capture_output=True)
+    with pytest.raises(InputError, match="no geo-projection"):
+        load_network(raw)
+
+
+def test_not_a_network(tmp_path):
+    bad = tmp_path / "x.net.xml"
+    bad.write_text("<html><body>nope</body></html>")
+    with pytest.raises(InputError, match="not a SUMO network"):
+        load_network(bad)
+    with pytest.raises(InputError, match="not found"):
+        load_network(tmp_path / "missing.net.xml")
