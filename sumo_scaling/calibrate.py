@@ -175,6 +175,15 @@ def calibrate(
         raise InputError(f"no usable trips in {trip_files}: all {n_read} rows dropped "
                          f"({_nonzero(dropped)})")
 
+    period, begin, day = assign_periods(trips.pickup_time.to_numpy(), config.period_min,
+                                        config.pool)
+    if config.pool == "weekdays":
+        dropped["outside_pool_days"] = int((period < 0).sum())
+    trips["period_begin_s"] = begin
+    trips = trips[period >= 0].reset_index(drop=True)
+    if trips.empty:
+        raise InputError(f"no weekday trips in {trip_files}")
+
     clock = time.perf_counter()
     matcher = EdgeMatcher(net)
     kw = dict(k=config.candidates, radius_m=config.match_radius_m,
@@ -199,19 +208,13 @@ def calibrate(
         path_speed = routes.distance_m / trips.duration_s.to_numpy()
     too_fast = routes.ok & (path_speed > config.trip_filter.max_path_speed_mph * MPH_TO_MPS)
     dropped["path_speed_above_max"] = int(too_fast.sum())
-    period, begin, day = assign_periods(trips.pickup_time.to_numpy(), config.period_min,
-                                        config.pool)
-    in_pool = period >= 0
-    if config.pool == "weekdays":
-        dropped["outside_pool_days"] = int((routes.ok & ~too_fast & ~in_pool).sum())
-    use = routes.ok & ~too_fast & in_pool
+    use = routes.ok & ~too_fast
     if not use.any():
         raise InputError(f"no usable trips in {trip_files} after matching and routing "
                          f"({_nonzero(dropped)})")
     a_all = routes.matrix(net.n_edges, np.flatnonzero(use))
     trips = trips[use].reset_index(drop=True)
     idx = np.flatnonzero(use)
-    trips["period_begin_s"] = begin[use]
     trips["network_distance_m"] = routes.distance_m[use]
     trips["origin_edge"] = net.edge_id[routes.origin[use]]
     trips["origin_pos_m"] = routes.origin_pos_m[use]

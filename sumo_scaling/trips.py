@@ -1,7 +1,7 @@
 """Read recorded taxi trips (CSV, CSV.gz, Parquet) in chunks and clean them.
 
 Every dropped row is counted under one reason, the first that applies, in this order:
-``missing_or_unparsable``, ``zero_coordinates``, ``invalid_local_time``, ``dropoff_not_after_pickup``,
+``malformed_row`` (a CSV line with the wrong number of fields), ``missing_or_unparsable``, ``zero_coordinates``, ``invalid_local_time``, ``dropoff_not_after_pickup``,
 ``speed_out_of_range`` (recorded distance / duration outside the speed range), ``outside_network_area``,
 ``outside_boundary``. Matching and routing add ``unmatched``, ``unroutable`` and
 ``path_speed_above_max`` (see :mod:`sumo_scaling.matching` and :mod:`sumo_scaling.routing`).
@@ -9,6 +9,7 @@ Every dropped row is counted under one reason, the first that applies, in this o
 
 from __future__ import annotations
 
+import csv
 import json
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
@@ -39,7 +40,7 @@ TLC_2016_COLUMNS: dict[str, str] = {
     "dropoff_lat": "dropoff_latitude",
 }
 REASONS_READ = (
-    "missing_or_unparsable", "zero_coordinates", "invalid_local_time", "dropoff_not_after_pickup",
+    "malformed_row", "missing_or_unparsable", "zero_coordinates", "invalid_local_time", "dropoff_not_after_pickup",
     "speed_out_of_range", "outside_network_area", "outside_boundary",
 )
 
@@ -95,7 +96,20 @@ def inside_rings(rings: Sequence[np.ndarray], lon: np.ndarray, lat: np.ndarray) 
     return inside
 
 
-def _batches(path: Path, needed: list[str], block_bytes: int) -> Iterator[pa.RecordBatch]:
+def _csv_header(path: Path) -> list[str]:
+    try:
+        with pa.input_stream(str(path), compression="detect") as fh:
+            first = fh.read(1 << 16).decode("utf-8-sig", errors="replace").splitlines()
+    except OSError as exc:
+        raise InputError(f"{path} is not a readable CSV file: {exc}") from None
+    if not first or not first[0].strip():
+        raise InputError(f"{path} is empty")
+    return [c.strip() for c in next(csv.reader(first[:1]))]
+
+
+def _batches(
+    path: Path, needed: list[str], block_bytes: int, dropped: Counter
+) -> Iterator[pa.RecordBatch]:
     name = path.name.lower()
     if name.endswith(".parquet") or name.endswith(".pq"):
         try:
@@ -107,26 +121,24 @@ def _batches(path: Path, needed: list[str], block_bytes: int) -> Iterator[pa.Rec
             raise InputError(f"{path}: missing column(s) {missing}; it has {pf.schema_arrow.names}")
         yield from pf.iter_batches(batch_size=500_000, columns=needed)
         return
-    stream = pa.input_stream(str(path), compression="detect")
+    def skip_malformed(row) -> str:
+        dropped["malformed_row"] += 1
+        return "skip"
+
+    header = _csv_header(path)
+    missing = [c for c in needed if c not in header]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {missing}; it has {header}")
     try:
         reader = pacsv.open_csv(
-            stream,
+            pa.input_stream(str(path), compression="detect"),
             read_options=pacsv.ReadOptions(block_size=block_bytes),
-            parse_options=pacsv.ParseOptions(invalid_row_handler=lambda row: "skip"),
+            parse_options=pacsv.ParseOptions(invalid_row_handler=skip_malformed),
             convert_options=pacsv.ConvertOptions(
-                include_columns=needed, column_types={c: pa.string() for c in needed},
-                include_missing_columns=False,
-            ),
+                include_columns=needed, column_types={c: pa.string() for c in needed}),
         )
-    except pa.ArrowInvalid as exc:
-        msg = str(exc)
-        if "include_columns" in msg or "not found" in msg.lower():
-            header = pacsv.open_csv(pa.input_stream(str(path), compression="detect")).schema.names
-            missing = [c for c in needed if c not in header]
-            raise InputError(f"{path}: missing column(s) {missing}; it has {header}") from None
-        if "Empty CSV" in msg:
-            raise InputError(f"{path} is empty") from None
-        raise InputError(f"{path} is not a readable CSV file: {msg}") from None
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise InputError(f"{path} is not a readable CSV file: {exc}") from None
     try:
         yield from reader
     except pa.ArrowInvalid as exc:
@@ -235,7 +247,7 @@ def read_trips(
     trips, dropped
         ``trips`` has one row per kept trip (local pickup time, duration_s, distance_m, coordinates
         in degrees and network metres, ``source_row`` = file index * 1e10 + data row); ``dropped``
-        counts rows per reason, ``dropped.total()`` + len(trips) = rows read.
+        counts rows per reason; ``trips.attrs["n_read"]`` counts rows read, malformed ones included.
     """
     if isinstance(paths, (str, Path)):
         paths = [paths]
@@ -257,7 +269,7 @@ def read_trips(
         path = require_file(path, "trip file")
         needed = list(dict.fromkeys(mapping.values()))
         row0 = 0
-        for batch in _batches(path, needed, block_bytes):
+        for batch in _batches(path, needed, block_bytes, dropped):
             raw = batch.to_pandas()
             df = pd.DataFrame({field: raw[col] for field, col in mapping.items()})
             df["source_row"] = k * 10**10 + row0 + np.arange(len(df), dtype=np.int64)
@@ -268,6 +280,7 @@ def read_trips(
         if row0 == 0:
             raise InputError(f"{path} holds no trip rows")
         n_read += row0
+    n_read += dropped["malformed_row"]
     if bar is not None:
         bar.close()
     trips = pd.concat(parts, ignore_index=True)

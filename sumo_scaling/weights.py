@@ -25,7 +25,7 @@ def write_weight_file(
     def write(tmp: Path) -> None:
         with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
             fh.write('<?xml version="1.0" encoding="UTF-8"?>\n')
-            fh.write("<!-- sumo-scaling travel times; load with --weight-files -->\n<meandata>\n")
+            fh.write("<!-- travel times by sumo-scaling, for the weight-files option -->\n<meandata>\n")
             for b, row in zip(begin_s, traveltime_s):
                 fh.write(f'    <interval id={quoteattr(interval_id)} begin="{b:.2f}" '
                          f'end="{b + period_s:.2f}">\n')

@@ -1,0 +1,131 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from synthetic import make_trips
+
+from sumo_scaling.network import load_network, sumo_binary
+
+SUMMARY_KEYS = {"n_trips_read", "n_trips_used", "dropped", "distance_offset", "methods",
+                "timings_s"}
+STAT_KEYS = {"p5_s", "p25_s", "p50_s", "p75_s", "p95_s", "max_s", "exact_share", "n"}
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "sumo_scaling.cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd)
+
+
+def _check_outputs(out, methods=("mfm", "ssm", "asm")):
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert set(summary["timings_s"]) >= {"read", "match", "route", "fit", "write"}
+    for m in methods:
+        assert (out / f"weights_{m}.xml").is_file()
+        assert (out / f"factors_{m}.parquet").is_file()
+        assert set(summary["methods"][m]) == {"in_sample", "held_out"}
+        assert set(summary["methods"][m]["held_out"]) == STAT_KEYS
+    for name in ("trips.parquet", "error_ranges.png", "distances.png"):
+        assert (out / name).is_file()
+    assert (out / "distances.png").read_bytes()[:4] == b"\x89PNG"
+    return summary
+
+
+@pytest.fixture(scope="module")
+def midtown_trips(midtown_net, tmp_path_factory):
+    net = load_network(midtown_net)
+    true = np.where(net.centroid_xy[:, 1] > np.median(net.centroid_xy[:, 1]), 2.5, 1.5)
+    trips, _ = make_trips(midtown_net, true, 300, seed=4)
+    path = tmp_path_factory.mktemp("midtown_trips") / "trips.csv"
+    trips.to_csv(path, index=False)
+    return path
+
+
+def test_calibrate_end_to_end_from_osm(root, midtown_trips, tmp_path):
+    osm = tmp_path / "midtown.osm.gz"
+    osm.write_bytes((root / "nets/midtown-manhattan/midtown-manhattan-drive_2025-01-25.osm.gz")
+                    .read_bytes())
+    proc = cli("calibrate", "--net", osm, "--trips", midtown_trips, "--folds", "3", "--quiet",
+               "--out", tmp_path / "out")
+    assert proc.returncode == 0, proc.stderr
+    summary = _check_outputs(tmp_path / "out")
+    assert summary["n_trips_used"] >= 0.95 * summary["n_trips_read"]
+    assert summary["distance_offset"]["within_250m"] > 0.95
+    held = {m: summary["methods"][m]["held_out"]["p50_s"] for m in ("mfm", "ssm", "asm")}
+    assert held["ssm"] < held["mfm"] and held["asm"] < held["mfm"]
+    assert "mfm" in proc.stdout and "held_out" in proc.stdout
+
+
+def test_net_command(root, tmp_path):
+    proc = cli("net", root / "nets/west-oakland/west-oakland.osm.gz", "-o", tmp_path / "wo.net.xml.gz")
+    assert proc.returncode == 0, proc.stderr
+    assert "edges" in proc.stdout and (tmp_path / "wo.net.xml.gz").is_file()
+
+
+def _assert_clean_error(proc, *words):
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("sumo-scaling: error:"), proc.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def test_bad_input_gives_one_line_and_exit_2(midtown_net, midtown_trips, tmp_path):
+    out = tmp_path / "o"
+    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", tmp_path / "nope.csv",
+                            "--out", out, "-q"), "trip file not found", "nope.csv")
+    _assert_clean_error(cli("calibrate", "--net", tmp_path / "none.net.xml", "--trips",
+                            midtown_trips, "--out", out, "-q"), "network file not found")
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", empty, "--out", out,
+                            "-q"), "empty.csv", "empty")
+    wrong = tmp_path / "wrong.csv"
+    wrong.write_text("a,b,c\n1,2,3\n")
+    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", wrong, "--out", out,
+                            "-q"), "wrong.csv", "missing column")
+    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", midtown_trips,
+                            "--methods", "mfm,xyz", "--out", out, "-q"), "unknown method", "xyz")
+    plain = tmp_path / "plain.net.xml"
+    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "-o", str(plain)],
+                   check=True, capture_output=True)
+    _assert_clean_error(cli("calibrate", "--net", plain, "--trips", midtown_trips, "--out", out,
+                            "-q"), "no geo-projection")
+    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", midtown_trips,
+                            "--period-min", "7", "--out", out, "-q"), "divide 1440")
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text('[network]\nosm = "x.osm"\n[calibration]\nperiod = 30\n')
+    _assert_clean_error(cli("run", bad_toml), "unknown key", "period")
+    assert not out.exists()
+
+
+def test_june_burst_scenario(root, tmp_path):
+    proc = cli("run", root / "scenarios/manhattan-2016-06-09.toml", "--out", tmp_path / "june",
+               "-q")
+    assert proc.returncode == 0, proc.stderr
+    summary = _check_outputs(tmp_path / "june")
+    assert summary["n_trips_read"] == 998
+    # the paper's matching figures: 73 % within 250 m, 92.3 % within 1 km
+    assert summary["distance_offset"]["within_250m"] >= 0.73
+    assert summary["distance_offset"]["within_1km"] >= 0.923
+    assert (tmp_path / "june" / "map_ssm.png").is_file()
+    ins = summary["methods"]
+    assert ins["ssm"]["in_sample"]["p50_s"] < ins["mfm"]["in_sample"]["p50_s"]
+    assert ins["asm"]["in_sample"]["exact_share"] > ins["mfm"]["in_sample"]["exact_share"]
+
+
+def test_march_typical_weekday_scenario(root, tmp_path):
+    proc = cli("run", root / "scenarios/manhattan-2016-03.toml", "--out", tmp_path / "march", "-q")
+    assert proc.returncode == 0, proc.stderr
+    summary = _check_outputs(tmp_path / "march")
+    assert summary["n_trips_read"] == 24422
+    assert summary["n_periods"] == 48  # weekdays pooled onto one day of 30-minute periods
+    assert summary["dropped"]["outside_pool_days"] > 0
+    assert summary["distance_offset"]["within_250m"] >= 0.73
+    assert summary["distance_offset"]["within_1km"] >= 0.923
+    text = (tmp_path / "march" / "weights_asm.xml").read_text()
+    assert text.count("<interval ") == 48
+    assert 'begin="84600.00" end="86400.00"' in text
