@@ -14,7 +14,19 @@ from .trips import TLC_2016_COLUMNS, TripFilter, read_trips
 
 __version__ = "0.1.0"
 __all__ = [
-    "Calibration", "CalibrationConfig", "InputError", "Network", "Scenario", "TLC_2016_COLUMNS",
-    "TripFilter", "build_network", "calibrate", "factor_table", "load_network", "load_scenario",
-    "read_trips", "run_scenario", "write_outputs",
+    "Calibration",
+    "CalibrationConfig",
+    "InputError",
+    "Network",
+    "Scenario",
+    "TLC_2016_COLUMNS",
+    "TripFilter",
+    "build_network",
+    "calibrate",
+    "factor_table",
+    "load_network",
+    "load_scenario",
+    "read_trips",
+    "run_scenario",
+    "write_outputs",
 ]

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from .errors import InputError, write_text_atomic
 from .evaluation import assign_folds, error_stats
 from .fitting import DEFAULT_SOLVER, METHODS, SOLVERS, average_by_key, fill, fit_edges, upper_bounds
-from .matching import EdgeMatcher
+from .matching import Candidates, EdgeMatcher
 from .network import Network, load_network
 from .periods import assign_periods, validate_period
 from .routing import Router
@@ -54,18 +54,23 @@ class CalibrationConfig:
         methods = tuple(m.strip().lower() for m in self.methods if m.strip())
         bad = [m for m in methods if m not in METHODS]
         if bad or not methods:
-            raise InputError(f"unknown method(s) {bad or methods}: choose from {', '.join(METHODS)}")
+            raise InputError(
+                f"unknown method(s) {bad or methods}: choose from {', '.join(METHODS)}"
+            )
         validate_period(self.period_min, self.pool)
         for name in ("cell_m", "min_speed_kmh", "match_radius_m"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)}")
         if self.folds < 0 or self.folds == 1:
-            raise InputError(f"folds must be 0 (no held-out evaluation) or at least 2, got {self.folds}")
+            raise InputError(
+                f"folds must be 0 (no held-out evaluation) or at least 2, got {self.folds}"
+            )
         for method, solver in self.solvers.items():
             if method not in SOLVERS or solver not in SOLVERS[method]:
                 raise InputError(f"unknown solver {solver!r} for {method!r}: {SOLVERS}")
-        return CalibrationConfig(**{**asdict(self), "methods": methods,
-                                    "trip_filter": self.trip_filter})
+        return CalibrationConfig(
+            **{**asdict(self), "methods": methods, "trip_filter": self.trip_filter}
+        )
 
 
 @dataclass
@@ -127,8 +132,12 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
                 bar.update(1)
     else:
         ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"])) as ex:
+        with ProcessPoolExecutor(
+            n_workers,
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"]),
+        ) as ex:
             for tag, factor, obs in ex.map(_fit_job, jobs, chunksize=1):
                 out[tag] = (factor, obs)
                 if bar is not None:
@@ -136,6 +145,84 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
     if bar is not None:
         bar.close()
     return out
+
+
+def _place_trips(
+    net: Network,
+    trips: pd.DataFrame,
+    config: CalibrationConfig,
+    dropped: Counter,
+    timings: dict,
+    progress: bool,
+):
+    """Match and route the trips; returns the kept trips, their route matrix, OD keys, offsets."""
+    clock = time.perf_counter()
+    matcher = EdgeMatcher(net)
+    kw = dict(
+        k=config.candidates, radius_m=config.match_radius_m, tolerance_m=config.match_tolerance_m
+    )
+    co = matcher.candidates(trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy(), **kw)
+    cd = matcher.candidates(trips.dropoff_x.to_numpy(), trips.dropoff_y.to_numpy(), **kw)
+    matched = co.matched & cd.matched
+    dropped["unmatched"] = int((~matched).sum())
+    trips = trips[matched].reset_index(drop=True)
+    co, cd = (Candidates(c.edge[matched], c.pos_m[matched], c.dist_m[matched]) for c in (co, cd))
+    timings["match"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    routes = Router(net).route(co, cd, trips.distance_m.to_numpy(), progress=progress)
+    timings["route"] = time.perf_counter() - clock
+    dropped["unroutable"] = int((~routes.ok).sum())
+    offset = np.abs(routes.distance_m - trips.distance_m.to_numpy())[routes.ok]
+    distance_offset = {
+        "within_250m": round(float(np.mean(offset <= 250)), 4),
+        "within_1km": round(float(np.mean(offset <= 1000)), 4),
+        "n": int(len(offset)),
+    }
+    with np.errstate(invalid="ignore", divide="ignore"):
+        path_speed = routes.distance_m / trips.duration_s.to_numpy()
+    too_fast = routes.ok & (path_speed > config.trip_filter.max_path_speed_mph * MPH_TO_MPS)
+    dropped["path_speed_above_max"] = int(too_fast.sum())
+    use = np.flatnonzero(routes.ok & ~too_fast)
+    trips = trips.iloc[use].reset_index(drop=True)
+    trips["network_distance_m"] = routes.distance_m[use]
+    trips["origin_edge"] = net.edge_id[routes.origin[use]]
+    trips["origin_pos_m"] = routes.origin_pos_m[use]
+    trips["destination_edge"] = net.edge_id[routes.destination[use]]
+    trips["destination_pos_m"] = routes.destination_pos_m[use]
+    a = routes.matrix(net.n_edges, use)
+    trips["free_flow_s"] = a @ net.free_flow_time_s
+    od_key = routes.origin[use] * net.n_edges + routes.destination[use]
+    return trips, a, od_key, distance_offset
+
+
+def _fit_all(
+    config: CalibrationConfig,
+    a: sp.csr_matrix,
+    dur: np.ndarray,
+    od_key: np.ndarray,
+    rows_of: list[np.ndarray],
+    folds: np.ndarray,
+    free: np.ndarray,
+    upper: np.ndarray,
+    edge_cells: sp.csr_matrix,
+    progress: bool,
+) -> dict:
+    """Every (method, period, fold) fit, fold -1 on all trips of the period; largest first."""
+    jobs = []
+    for method in config.methods:
+        solver = config.solvers.get(method, DEFAULT_SOLVER[method])
+        for p, rows in enumerate(rows_of):
+            subsets = [(-1, rows)] + [(f, rows[folds[rows] != f]) for f in range(config.folds)]
+            for f, train in subsets:
+                if len(train) and (f < 0 or len(train) < len(rows)):
+                    jobs.append(
+                        ((method, p, f), method, solver, a[train], dur[train], od_key[train])
+                    )
+    jobs.sort(key=lambda job: (-job[3].nnz, job[0]))
+    _WORKER.update(free=free, upper=upper, cells=edge_cells)
+    n_workers = min(config.jobs or os.cpu_count() or 1, max(1, len(jobs)))
+    return _run_jobs(jobs, n_workers, progress)
 
 
 def calibrate(
@@ -167,86 +254,38 @@ def calibrate(
     timings: dict[str, float] = {}
     clock = time.perf_counter()
     net = network if isinstance(network, Network) else load_network(network)
-    trips, dropped = read_trips(trip_files, net, boundary, columns, config.trip_filter,
-                                progress=progress)
+    trips, dropped = read_trips(
+        trip_files, net, boundary, columns, config.trip_filter, progress=progress
+    )
     n_read = int(trips.attrs["n_read"])
     timings["read"] = time.perf_counter() - clock
-    if trips.empty:
-        raise InputError(f"no usable trips in {trip_files}: all {n_read} rows dropped "
-                         f"({_nonzero(dropped)})")
-
-    period, begin, day = assign_periods(trips.pickup_time.to_numpy(), config.period_min,
-                                        config.pool)
+    period, begin, day = assign_periods(
+        trips.pickup_time.to_numpy(), config.period_min, config.pool
+    )
     if config.pool == "weekdays":
         dropped["outside_pool_days"] = int((period < 0).sum())
     trips["period_begin_s"] = begin
     trips = trips[period >= 0].reset_index(drop=True)
+    if not trips.empty:
+        trips, a, od_key, distance_offset = _place_trips(
+            net, trips, config, dropped, timings, progress
+        )
     if trips.empty:
-        raise InputError(f"no weekday trips in {trip_files}")
-
-    clock = time.perf_counter()
-    matcher = EdgeMatcher(net)
-    kw = dict(k=config.candidates, radius_m=config.match_radius_m,
-              tolerance_m=config.match_tolerance_m)
-    co = matcher.candidates(trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy(), **kw)
-    cd = matcher.candidates(trips.dropoff_x.to_numpy(), trips.dropoff_y.to_numpy(), **kw)
-    matched = co.matched & cd.matched
-    dropped["unmatched"] = int((~matched).sum())
-    trips = trips[matched].reset_index(drop=True)
-    co, cd = (type(co)(c.edge[matched], c.pos_m[matched], c.dist_m[matched]) for c in (co, cd))
-    timings["match"] = time.perf_counter() - clock
-
-    clock = time.perf_counter()
-    routes = Router(net).route(co, cd, trips.distance_m.to_numpy(), progress=progress)
-    timings["route"] = time.perf_counter() - clock
-    dropped["unroutable"] = int((~routes.ok).sum())
-    offset = np.abs(routes.distance_m - trips.distance_m.to_numpy())[routes.ok]
-    distance_offset = {"within_250m": round(float(np.mean(offset <= 250)), 4),
-                       "within_1km": round(float(np.mean(offset <= 1000)), 4),
-                       "n": int(len(offset))}
-    with np.errstate(invalid="ignore", divide="ignore"):
-        path_speed = routes.distance_m / trips.duration_s.to_numpy()
-    too_fast = routes.ok & (path_speed > config.trip_filter.max_path_speed_mph * MPH_TO_MPS)
-    dropped["path_speed_above_max"] = int(too_fast.sum())
-    use = routes.ok & ~too_fast
-    if not use.any():
-        raise InputError(f"no usable trips in {trip_files} after matching and routing "
-                         f"({_nonzero(dropped)})")
-    a_all = routes.matrix(net.n_edges, np.flatnonzero(use))
-    trips = trips[use].reset_index(drop=True)
-    idx = np.flatnonzero(use)
-    trips["network_distance_m"] = routes.distance_m[use]
-    trips["origin_edge"] = net.edge_id[routes.origin[use]]
-    trips["origin_pos_m"] = routes.origin_pos_m[use]
-    trips["destination_edge"] = net.edge_id[routes.destination[use]]
-    trips["destination_pos_m"] = routes.destination_pos_m[use]
-    free = net.free_flow_time_s
-    trips["free_flow_s"] = a_all @ free
-    od_key = routes.origin[idx] * net.n_edges + routes.destination[idx]
+        raise InputError(
+            f"no usable trips in {trip_files}: all {n_read} rows dropped ({_nonzero(dropped)})"
+        )
 
     clock = time.perf_counter()
     begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
-    folds = assign_folds(p_of_trip, config.folds, config.seed) if config.folds else \
-        np.zeros(len(trips), np.int64)
+    folds = assign_folds(p_of_trip, config.folds, config.seed)
     trips["period"] = p_of_trip
     trips["fold"] = folds if config.folds else -1
+    free = net.free_flow_time_s
     upper = upper_bounds(net.speed_mps, config.min_speed_kmh / 3.6)
     edge_cells, cells = net.edge_cells(config.cell_m)
     rows_of = [np.flatnonzero(p_of_trip == p) for p in range(len(begin_s))]
-    jobs = []
     dur = trips.duration_s.to_numpy()
-    for method in config.methods:
-        solver = config.solvers.get(method, DEFAULT_SOLVER[method])
-        for p, rows in enumerate(rows_of):
-            jobs.append(((method, p, -1), method, solver, a_all[rows], dur[rows], od_key[rows]))
-            for f in range(config.folds):
-                train = rows[folds[rows] != f]
-                if len(train) and len(train) < len(rows):
-                    jobs.append(((method, p, f), method, solver, a_all[train], dur[train],
-                                 od_key[train]))
-    _WORKER.update(free=free, upper=upper, cells=edge_cells)
-    n_workers = config.jobs or os.cpu_count() or 1
-    results = _run_jobs(jobs, min(n_workers, max(1, len(jobs))), progress)
+    results = _fit_all(config, a, dur, od_key, rows_of, folds, free, upper, edge_cells, progress)
     timings["fit"] = time.perf_counter() - clock
 
     factors: dict[str, np.ndarray] = {}
@@ -259,35 +298,38 @@ def calibrate(
         in_s = np.full(len(trips), np.nan)
         held = np.full(len(trips), np.nan)
         for p, rows in enumerate(rows_of):
-            in_s[rows] = a_all[rows] @ (x[p] * free)
+            in_s[rows] = a[rows] @ (x[p] * free)
             for f in range(config.folds):
-                key = (method, p, f)
                 test = rows[folds[rows] == f]
-                if key in results and len(test):
-                    held[test] = a_all[test] @ (results[key][0] * free)
+                if (method, p, f) in results and len(test):
+                    held[test] = a[test] @ (results[(method, p, f)][0] * free)
         trips[f"{method}_in_sample_s"] = in_s
         trips[f"{method}_held_out_s"] = held
-        methods_summary[method] = {"in_sample": error_stats(in_s, dur),
-                                   "held_out": error_stats(held, dur)}
-    free_stats = error_stats(trips.free_flow_s.to_numpy(), dur)
+        methods_summary[method] = {
+            "in_sample": error_stats(in_s, dur),
+            "held_out": error_stats(held, dur),
+        }
     summary = {
         "n_trips_read": n_read,
         "n_trips_used": int(len(trips)),
         "dropped": {k: int(v) for k, v in dropped.items()},
         "distance_offset": distance_offset,
         "n_periods": int(len(begin_s)),
-        "trips_per_period": {"min": int(min(map(len, rows_of))),
-                             "median": float(np.median([len(r) for r in rows_of])),
-                             "max": int(max(map(len, rows_of)))},
+        "trips_per_period": {
+            "min": int(min(map(len, rows_of))),
+            "median": float(np.median([len(r) for r in rows_of])),
+            "max": int(max(map(len, rows_of))),
+        },
         "observed_edges_per_period_median": float(np.median(observed.sum(axis=1))),
         "simulated_day": str(day) if config.pool == "none" else f"pooled ({config.pool})",
-        "free_flow": free_stats,
+        "free_flow": error_stats(trips.free_flow_s.to_numpy(), dur),
         "methods": methods_summary,
         "config": _config_dict(config),
         "timings_s": timings,
     }
-    return Calibration(net, config, trips, a_all, begin_s, factors, observed, edge_cells, cells, day,
-                       summary)
+    return Calibration(
+        net, config, trips, a, begin_s, factors, observed, edge_cells, cells, day, summary
+    )
 
 
 def _nonzero(dropped: Counter) -> str:
@@ -306,33 +348,43 @@ def factor_table(cal: Calibration, method: str) -> pd.DataFrame:
     net = cal.network
     n_p, n_e = cal.factors[method].shape
     cells_of_edge = cal.edge_cells.tolil().rows
-    cell_names = np.array([";".join(f"{cal.cells[c][0]}_{cal.cells[c][1]}" for c in r)
-                           for r in cells_of_edge], dtype=object)
+    cell_names = np.array(
+        [";".join(f"{cal.cells[c][0]}_{cal.cells[c][1]}" for c in r) for r in cells_of_edge],
+        dtype=object,
+    )
     x = cal.factors[method]
     tt = x * net.free_flow_time_s[None, :]
-    return pd.DataFrame({
-        "edge_id": np.tile(net.edge_id, n_p).astype(str),
-        "period_begin_s": np.repeat(cal.begin_s, n_e),
-        "factor": x.ravel(),
-        "traveltime_s": tt.ravel(),
-        "speed_kmh": (net.length_m[None, :] / tt * 3.6).ravel(),
-        "observed": cal.observed.ravel(),
-        "cells": np.tile(cell_names, n_p).astype(str),
-    })
+    return pd.DataFrame(
+        {
+            "edge_id": np.tile(net.edge_id, n_p).astype(str),
+            "period_begin_s": np.repeat(cal.begin_s, n_e),
+            "factor": x.ravel(),
+            "traveltime_s": tt.ravel(),
+            "speed_kmh": (net.length_m[None, :] / tt * 3.6).ravel(),
+            "observed": cal.observed.ravel(),
+            "cells": np.tile(cell_names, n_p).astype(str),
+        }
+    )
 
 
 def write_outputs(cal: Calibration, out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
-    """Write weight files, factor tables, the trip table, plots and summary.json into ``out_dir``."""
+    """Write weight files, factor and trip tables, plots and summary.json into ``out_dir``."""
     clock = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     for method in cal.config.methods:
         written[f"weights_{method}"] = write_weight_file(
-            out / f"weights_{method}.xml", method, cal.network.edge_id, cal.begin_s,
-            cal.period_s, cal.traveltime_s(method))
-        written[f"factors_{method}"] = write_table(out / f"factors_{method}.parquet",
-                                                   factor_table(cal, method))
+            out / f"weights_{method}.xml",
+            method,
+            cal.network.edge_id,
+            cal.begin_s,
+            cal.period_s,
+            cal.traveltime_s(method),
+        )
+        written[f"factors_{method}"] = write_table(
+            out / f"factors_{method}.parquet", factor_table(cal, method)
+        )
     written["trips"] = write_table(out / "trips.parquet", cal.trips)
     if plots:
         from .plots import plot_all
@@ -340,6 +392,7 @@ def write_outputs(cal: Calibration, out_dir: str | Path, plots: bool = True) -> 
         written.update(plot_all(cal, out))
     cal.summary["timings_s"]["write"] = time.perf_counter() - clock
     cal.summary["timings_s"] = {k: round(v, 3) for k, v in cal.summary["timings_s"].items()}
-    written["summary"] = write_text_atomic(out / "summary.json",
-                                           json.dumps(cal.summary, indent=2) + "\n")
+    written["summary"] = write_text_atomic(
+        out / "summary.json", json.dumps(cal.summary, indent=2) + "\n"
+    )
     return written

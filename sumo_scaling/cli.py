@@ -24,6 +24,17 @@ def _parse_columns(text: str | None) -> dict[str, str]:
     return out
 
 
+def _parse_solvers(text: str | None) -> dict[str, str]:
+    out = {}
+    for item in (text or "").split(","):
+        if item.strip():
+            method, sep, solver = item.partition("=")
+            if not sep:
+                raise InputError(f"--solver expects METHOD=SOLVER[,...], got {item!r}")
+            out[method.strip()] = solver.strip()
+    return out
+
+
 def _network_arg(path: str) -> Path:
     from .network import build_network
 
@@ -38,22 +49,28 @@ def _cmd_net(args: argparse.Namespace) -> None:
 
     net_file = build_network(args.osm_file, args.output, args.config, force=args.force)
     net = load_network(net_file)
-    print(f"{net_file}: {net.n_edges} edges, {net.length_m.sum() / 1000:.1f} km, "
-          f"{len(net.arc_from)} connections")
+    print(
+        f"{net_file}: {net.n_edges} edges, {net.length_m.sum() / 1000:.1f} km, "
+        f"{len(net.arc_from)} connections"
+    )
 
 
 def _print_summary(summary: dict, out: Path) -> None:
-    print(f"trips read {summary['n_trips_read']}, used {summary['n_trips_used']} "
-          f"in {summary['n_periods']} periods; route distance within 250 m / 1 km of the "
-          f"recorded: {summary['distance_offset']['within_250m']:.1%} / "
-          f"{summary['distance_offset']['within_1km']:.1%}")
+    print(
+        f"trips read {summary['n_trips_read']}, used {summary['n_trips_used']} "
+        f"in {summary['n_periods']} periods; route distance within 250 m / 1 km of the "
+        f"recorded: {summary['distance_offset']['within_250m']:.1%} / "
+        f"{summary['distance_offset']['within_1km']:.1%}"
+    )
     print(f"{'method':8} {'':10} {'p50 [min]':>10} {'p95 [min]':>10} {'within 1 s':>11}")
     for method, res in summary["methods"].items():
         for kind in ("in_sample", "held_out"):
             r = res[kind]
             if r["n"]:
-                print(f"{method:8} {kind:10} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
-                      f"{r['exact_share']:11.2%}")
+                print(
+                    f"{method:8} {kind:10} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
+                    f"{r['exact_share']:11.2%}"
+                )
     print(f"outputs in {out}")
 
 
@@ -62,12 +79,25 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     from .trips import TripFilter
 
     config = CalibrationConfig(
-        methods=tuple(args.methods.split(",")), period_min=args.period_min, cell_m=args.cell_m,
-        min_speed_kmh=args.min_speed_kmh, folds=args.folds, pool=args.pool, seed=args.seed,
-        jobs=args.jobs, trip_filter=TripFilter(timezone=args.timezone),
+        methods=tuple(args.methods.split(",")),
+        period_min=args.period_min,
+        cell_m=args.cell_m,
+        min_speed_kmh=args.min_speed_kmh,
+        folds=args.folds,
+        pool=args.pool,
+        seed=args.seed,
+        jobs=args.jobs,
+        solvers=_parse_solvers(args.solver),
+        trip_filter=TripFilter(timezone=args.timezone),
     )
-    cal = calibrate(_network_arg(args.net), args.trips, config, boundary=args.boundary,
-                    columns=_parse_columns(args.columns), progress=not args.quiet)
+    cal = calibrate(
+        _network_arg(args.net),
+        args.trips,
+        config,
+        boundary=args.boundary,
+        columns=_parse_columns(args.columns),
+        progress=not args.quiet,
+    )
     write_outputs(cal, args.out, plots=not args.no_plots)
     _print_summary(cal.summary, Path(args.out))
 
@@ -104,12 +134,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-speed-kmh", type=float, default=1.609, help="S_min (1 mph)")
     p.add_argument("--folds", type=int, default=5, help="cross-validation folds (0: none)")
     p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
-    p.add_argument("--pool", choices=("none", "weekdays", "all"), default="none",
-                   help="fold days onto one by time of day")
+    p.add_argument(
+        "--pool",
+        choices=("none", "weekdays", "all"),
+        default="none",
+        help="fold days onto one by time of day",
+    )
     p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
     p.add_argument("--timezone", default="America/New_York", help="time zone of naive times")
     p.add_argument("--seed", type=int, default=0, help="seed of the folds")
     p.add_argument("--jobs", type=int, default=0, help="fit processes (0: one per core)")
+    p.add_argument(
+        "--solver",
+        help="METHOD=SOLVER,...: ssm=clarabel|cvxpy|lsq, asm=highs|highs-ipm|cvxpy",
+    )
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -132,8 +170,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"sumo-scaling: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     except OSError as exc:
-        print(f"sumo-scaling: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
-              file=sys.stderr)
+        print(
+            f"sumo-scaling: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
+            file=sys.stderr,
+        )
         return EXIT_INPUT
     except KeyboardInterrupt:
         print("sumo-scaling: interrupted", file=sys.stderr)

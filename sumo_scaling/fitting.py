@@ -1,8 +1,8 @@
 """Per-period travel-time factors: MFM, SSM, ASM, and the fill of edges no route used.
 
 A period's data is a sparse matrix ``A`` (observations x edges) of traversed edge fractions and the
-recorded durations ``t_s``. Every method returns one factor per edge, ``x_e``, with the scaled travel
-time ``x_e * free_flow_time_s[e]``, and respects ``1 <= x_e <= upper[e]`` where
+recorded durations ``t_s``. Every method returns one factor per edge, ``x_e``, with the scaled
+travel time ``x_e * free_flow_time_s[e]``, and respects ``1 <= x_e <= upper[e]`` where
 ``upper = speed / S_min`` (the paper's ``x_e t_e <= length_e / S_min``).
 """
 
@@ -15,7 +15,11 @@ import numpy as np
 import scipy.sparse as sp
 
 METHODS = ("mfm", "ssm", "asm")
-SOLVERS = {"ssm": ("clarabel", "cvxpy", "lsq"), "asm": ("highs", "cvxpy"), "mfm": ("closed-form",)}
+SOLVERS = {
+    "ssm": ("clarabel", "cvxpy", "lsq"),
+    "asm": ("highs", "highs-ipm", "cvxpy"),
+    "mfm": ("closed-form",),
+}
 DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs"}
 
 
@@ -64,8 +68,16 @@ def _solve_ssm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     if solver == "lsq":
         from scipy.optimize import lsq_linear
 
-        res = lsq_linear(m, t, bounds=(lo, hi), method="trf", lsq_solver="lsmr",
-                         tol=1e-10, lsmr_tol="auto", max_iter=500)
+        res = lsq_linear(
+            m,
+            t,
+            bounds=(lo, hi),
+            method="trf",
+            lsq_solver="lsmr",
+            tol=1e-10,
+            lsmr_tol="auto",
+            max_iter=500,
+        )
         if res.status < 0:
             raise FitError(f"lsq_linear failed: {res.message}")
         return res.x
@@ -82,11 +94,14 @@ def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: n
     p = sp.block_diag([sp.csc_matrix((k, k)), 2.0 * sp.identity(n)], format="csc")
     q = np.zeros(k + n)
     eye_k = sp.identity(k, format="csc")
-    a = sp.vstack([
-        sp.hstack([m, -sp.identity(n)]),
-        sp.hstack([-eye_k, sp.csc_matrix((k, n))]),
-        sp.hstack([eye_k, sp.csc_matrix((k, n))]),
-    ], format="csc")
+    a = sp.vstack(
+        [
+            sp.hstack([m, -sp.identity(n)]),
+            sp.hstack([-eye_k, sp.csc_matrix((k, n))]),
+            sp.hstack([eye_k, sp.csc_matrix((k, n))]),
+        ],
+        format="csc",
+    )
     b = np.concatenate([t, -lo, hi])
     settings = clarabel.DefaultSettings()
     settings.verbose = False
@@ -98,16 +113,19 @@ def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: n
 
 
 def _solve_asm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, solver: str):
-    if solver == "highs":
+    if solver in ("highs", "highs-ipm"):
         from scipy.optimize import linprog
 
         n, k = m.shape
         eye = sp.identity(n, format="csr")
         a_eq = sp.hstack([m, eye, -eye], format="csc")
         c = np.concatenate([np.zeros(k), np.ones(2 * n)])
-        bounds = np.column_stack([np.concatenate([lo, np.zeros(2 * n)]),
-                                  np.concatenate([hi, np.full(2 * n, np.inf)])])
-        res = linprog(c, A_eq=a_eq, b_eq=t, bounds=bounds, method="highs")
+        bounds = np.column_stack(
+            [np.concatenate([lo, np.zeros(2 * n)]), np.concatenate([hi, np.full(2 * n, np.inf)])]
+        )
+        res = linprog(
+            c, A_eq=a_eq, b_eq=t, bounds=bounds, method="highs-ds" if solver == "highs" else solver
+        )
         if res.status != 0:
             raise FitError(f"HiGHS failed: {res.message}")
         return res.x[:k]
@@ -130,10 +148,14 @@ def _cvxpy_solve(m, t, lo, hi, loss: str) -> np.ndarray:
 
 
 def fit_edges(
-    method: str, a: sp.csr_matrix, t_s: np.ndarray, free_time_s: np.ndarray, upper: np.ndarray,
+    method: str,
+    a: sp.csr_matrix,
+    t_s: np.ndarray,
+    free_time_s: np.ndarray,
+    upper: np.ndarray,
     solver: str | None = None,
 ) -> Fit:
-    """Fit one period with ``method`` (mfm, ssm, asm); unobserved edges are NaN (see :func:`fill`)."""
+    """Fit one period with ``method``; unobserved edges get NaN (see :func:`fill`)."""
     if method == "mfm":
         return fit_mfm(a, t_s, free_time_s, upper)
     solver = solver or DEFAULT_SOLVER[method]

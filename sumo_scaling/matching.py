@@ -1,4 +1,4 @@
-"""Match points to nearby network edges (several candidates per point), vectorised with a KD-tree."""
+"""Match points to nearby network edges, several candidates per point, with a KD-tree."""
 
 from __future__ import annotations
 
@@ -48,8 +48,9 @@ class EdgeMatcher:
         edge_cum0 = np.where(n_pts > 1, cum[first_seg] - seg_len[first_seg], 0.0)
         seg_off = cum - seg_len - np.repeat(edge_cum0, n_pts - 1)
         shape_len = np.bincount(seg_edge, seg_len, network.n_edges)
-        scale = np.divide(network.length_m, shape_len, out=np.ones(network.n_edges),
-                          where=shape_len > 0)
+        scale = np.divide(
+            network.length_m, shape_len, out=np.ones(network.n_edges), where=shape_len > 0
+        )
         # cut segments into pieces
         pieces = np.maximum(1, np.ceil(seg_len / piece_m)).astype(np.int64)
         seg_of = np.repeat(np.arange(len(a)), pieces)
@@ -69,8 +70,13 @@ class EdgeMatcher:
         self._tree = cKDTree((self._p0 + self._p1) / 2)
 
     def candidates(
-        self, x: np.ndarray, y: np.ndarray, k: int = 4, radius_m: float = 100.0,
-        tolerance_m: float = 30.0, search: int = 32,
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        k: int = 4,
+        radius_m: float = 100.0,
+        tolerance_m: float = 30.0,
+        search: int = 32,
     ) -> Candidates:
         """Candidate edges of each point.
 
@@ -97,32 +103,33 @@ class EdgeMatcher:
         p0, p1 = self._p0[idx], self._p1[idx]
         d = p1 - p0
         dd = np.einsum("nkj,nkj->nk", d, d)
-        t = np.clip(np.einsum("nkj,nkj->nk", pts[:, None, :] - p0, d)
-                    / np.where(dd > 0, dd, 1), 0.0, 1.0)
+        t = np.clip(
+            np.einsum("nkj,nkj->nk", pts[:, None, :] - p0, d) / np.where(dd > 0, dd, 1), 0.0, 1.0
+        )
         proj = p0 + d * t[..., None]
         dist = np.hypot(*(pts[:, None, :] - proj).transpose(2, 0, 1))
         dist = np.where(valid & (dist <= radius_m), dist, np.inf)
         edge = self._edge[idx]
         pos = (self._off0[idx] + np.sqrt(dd) * t) * self._scale[edge]
         pos = np.minimum(pos, self.network.length_m[edge])
-        # one entry per (point, edge): its nearest piece
-        row = np.repeat(np.arange(n), search)
-        e, dist_f, pos_f = edge.ravel(), dist.ravel(), pos.ravel()
-        order = np.lexsort((dist_f, e, row))
-        row, e, dist_f, pos_f = row[order], e[order], dist_f[order], pos_f[order]
-        first = np.ones(len(row), bool)
-        first[1:] = (row[1:] != row[:-1]) | (e[1:] != e[:-1])
-        row, e, dist_f, pos_f = row[first], e[first], dist_f[first], pos_f[first]
-        order = np.lexsort((e, dist_f, row))
-        row, e, dist_f, pos_f = row[order], e[order], dist_f[order], pos_f[order]
-        rank = np.arange(len(row)) - np.searchsorted(row, row, side="left")
-        nearest = np.full(n, np.inf)
-        np.minimum.at(nearest, row, dist_f)
-        keep = (rank < k) & np.isfinite(dist_f) & (dist_f <= nearest[row] + tolerance_m)
+        # per row: nearest first, then only the first (nearest) piece of each edge
+        order = np.argsort(dist, axis=1, kind="stable")
+        dist, edge, pos = (np.take_along_axis(v, order, axis=1) for v in (dist, edge, pos))
+        by_edge = np.argsort(edge, axis=1, kind="stable")
+        e_sorted = np.take_along_axis(edge, by_edge, axis=1)
+        dup_sorted = np.zeros_like(e_sorted, dtype=bool)
+        dup_sorted[:, 1:] = e_sorted[:, 1:] == e_sorted[:, :-1]
+        dup = np.empty_like(dup_sorted)
+        np.put_along_axis(dup, by_edge, dup_sorted, axis=1)
+        ok = ~dup & np.isfinite(dist) & (dist <= dist[:, :1] + tolerance_m)
+        rank = np.cumsum(ok, axis=1) - 1
+        ok &= rank < k
+        rows, cols = np.nonzero(ok)
         out_e = np.full((n, k), -1, np.int64)
         out_p = np.zeros((n, k))
         out_d = np.full((n, k), np.inf)
-        out_e[row[keep], rank[keep]] = e[keep]
-        out_p[row[keep], rank[keep]] = pos_f[keep]
-        out_d[row[keep], rank[keep]] = dist_f[keep]
+        slot = rank[rows, cols]
+        out_e[rows, slot] = edge[rows, cols]
+        out_p[rows, slot] = pos[rows, cols]
+        out_d[rows, slot] = dist[rows, cols]
         return Candidates(out_e, out_p, out_d)

@@ -26,7 +26,7 @@ VCLASS = "passenger"
 
 
 def sumo_binary(name: str) -> str:
-    """Path of a SUMO executable (netconvert, sumo, duarouter, netgenerate) of the eclipse-sumo wheel."""
+    """Path of a SUMO executable (netconvert, sumo, duarouter, ...) of the eclipse-sumo wheel."""
     try:
         import sumo
 
@@ -88,8 +88,16 @@ def build_network(
         return net_file
     net_file.parent.mkdir(parents=True, exist_ok=True)
     tmp = net_file.with_name(f".{net_file.name}.tmp.net.xml.gz")
-    cmd = [sumo_binary("netconvert"), "-c", str(config_file), "--osm-files", str(osm_file),
-           "-o", str(tmp), "--no-warnings"]
+    cmd = [
+        sumo_binary("netconvert"),
+        "-c",
+        str(config_file),
+        "--osm-files",
+        str(osm_file),
+        "-o",
+        str(tmp),
+        "--no-warnings",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         tmp.unlink(missing_ok=True)
@@ -128,7 +136,8 @@ class Network:
     shape_start, shape_xy
         Edge ``i``'s polyline is ``shape_xy[shape_start[i]:shape_start[i+1]]`` in network metres.
     arc_from, arc_to, arc_via_length_m
-        Connections usable by passenger cars: from edge, to edge, length of the junction lanes crossed.
+        Connections usable by passenger cars: from edge, to edge, length of the junction lanes
+        crossed.
     """
 
     path: Path
@@ -174,13 +183,14 @@ class Network:
 
     def xy_to_lonlat(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lon, lat = self.transformer.transform(
-            np.asarray(x) - self.net_offset[0], np.asarray(y) - self.net_offset[1],
+            np.asarray(x) - self.net_offset[0],
+            np.asarray(y) - self.net_offset[1],
             direction="INVERSE",
         )
         return np.asarray(lon), np.asarray(lat)
 
     def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Straight pieces of all edge shapes: ``(edge_index, start_xy, end_xy)``, in shape order."""
+        """Straight pieces of all edge shapes: ``(edge_index, start_xy, end_xy)``."""
         seg_edge = np.repeat(np.arange(self.n_edges), np.diff(self.shape_start) - 1)
         is_start = np.ones(len(self.shape_xy), bool)
         is_start[self.shape_start[1:] - 1] = False
@@ -195,7 +205,7 @@ class Network:
         seg_len = np.hypot(*(b - a).T)
         pieces = np.maximum(1, np.ceil(seg_len / step_m)).astype(np.int64)
         seg_of_point = np.repeat(np.arange(len(a)), pieces)
-        frac = (np.arange(len(seg_of_point)) - np.repeat(np.cumsum(pieces) - pieces, pieces))
+        frac = np.arange(len(seg_of_point)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
         frac = frac / pieces[seg_of_point]
         pts = a[seg_of_point] + (b - a)[seg_of_point] * frac[:, None]
         ends = self.shape_xy[self.shape_start[1:] - 1]
@@ -275,8 +285,15 @@ def load_network(net_file: str | Path) -> Network:
                         if via:
                             internal_next[lane] = via
                     else:
-                        raw_conns.append((frm, to, int(el.get("fromLane")),
-                                          int(el.get("toLane")), el.get("via", "")))
+                        raw_conns.append(
+                            (
+                                frm,
+                                to,
+                                int(el.get("fromLane")),
+                                int(el.get("toLane")),
+                                el.get("via", ""),
+                            )
+                        )
                     el.clear()
                 elif tag == "location":
                     location = dict(el.attrib)
@@ -286,8 +303,10 @@ def load_network(net_file: str | Path) -> Network:
         raise InputError(f"{net_file} is not a SUMO network (no <location> or no edges)")
     proj = location.get("projParameter", "!")
     if proj == "!":
-        raise InputError(f"{net_file} has no geo-projection (projParameter '!'): build it from OSM "
-                         "or with netconvert --proj.utm so that trip coordinates can be placed")
+        raise InputError(
+            f"{net_file} has no geo-projection (projParameter '!'): build it from OSM "
+            "or with netconvert --proj.utm so that trip coordinates can be placed"
+        )
     index = {e: i for i, e in enumerate(ids)}
     arcs: dict[tuple[int, int], float] = {}
     for frm, to, fl, tl, via in raw_conns:

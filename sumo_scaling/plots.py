@@ -55,8 +55,12 @@ def plot_error_ranges(cal: Calibration, path: Path) -> Path:
     for ax, kind in zip(axes[0], kinds):
         for i, m in enumerate(methods):
             shares = error_shares(cal.trips[f"{m}_{kind}_s"].to_numpy() - dur)
-            ax.bar(np.arange(len(ERROR_LABELS)) + (i - (len(methods) - 1) / 2) * width,
-                   100 * shares, width, label=m.upper())
+            ax.bar(
+                np.arange(len(ERROR_LABELS)) + (i - (len(methods) - 1) / 2) * width,
+                100 * shares,
+                width,
+                label=m.upper(),
+            )
         ax.set_xticks(np.arange(len(ERROR_LABELS)), ERROR_LABELS, rotation=20)
         ax.set_ylabel("trips [%]")
         ax.set_title(f"absolute trip-time error, {kind.replace('_', '-')}")
@@ -126,7 +130,8 @@ def plot_all(cal: Calibration, out: Path) -> dict[str, Path]:
         "plot_distances": plot_distances(cal, out / "distances.png"),
     }
     busiest = int(np.bincount(cal.trips.period.to_numpy()).argmax())
-    method = next((m for m in ("ssm", "asm", "mfm") if m in cal.config.methods),
-                  cal.config.methods[0])
+    method = next(
+        (m for m in ("ssm", "asm", "mfm") if m in cal.config.methods), cal.config.methods[0]
+    )
     written["plot_map"] = plot_period_map(cal, method, busiest, out / f"map_{method}.png")
     return written

@@ -1,8 +1,9 @@
 """Shortest-distance routing of many trips at once on the network's edge graph.
 
-Nodes of the graph are edges; an arc u -> v is a connection, weighted by the junction lanes it crosses
-plus the length of v. One Dijkstra tree (``scipy.sparse.csgraph``) is grown per distinct origin edge,
-in blocks of origins. Distances include the junction lanes, as libsumo's ``findRoute`` length does.
+Nodes of the graph are edges; an arc u -> v is a connection, weighted by the junction lanes it
+crosses plus the length of v. One Dijkstra tree (``scipy.sparse.csgraph``) is grown per distinct
+origin edge, in blocks of origins. Distances include the junction lanes, as libsumo's
+``findRoute`` length does.
 """
 
 from __future__ import annotations
@@ -83,8 +84,12 @@ class Router:
         return np.where(loop, length[o] - po + cyc[row] - (length[o] - pd_), net)
 
     def route(
-        self, origins: Candidates, destinations: Candidates, target_m: np.ndarray | None = None,
-        block: int = 256, progress: bool = False,
+        self,
+        origins: Candidates,
+        destinations: Candidates,
+        target_m: np.ndarray | None = None,
+        block: int = 256,
+        progress: bool = False,
     ) -> Routes:
         """Choose a candidate pair per trip and its shortest-distance route.
 
@@ -115,7 +120,7 @@ class Router:
         sources = np.unique(o)
         bar = _bar(progress, 2 * len(sources), "route")
         for lo in range(0, len(sources), block):
-            src = sources[lo:lo + block]
+            src = sources[lo : lo + block]
             dist = self.distances(src)
             cyc, _ = self._cycle(dist, src)
             sel = np.flatnonzero((o >= src[0]) & (o <= src[-1]))
@@ -153,7 +158,7 @@ class Router:
         trip_parts, edge_parts, step_parts = [], [], []
         sources = np.unique(o[ok])
         for lo in range(0, len(sources), block):
-            src = sources[lo:lo + block]
+            src = sources[lo : lo + block]
             dist, pred = self.distances(src, with_predecessors=True)
             _, cyc_pred = self._cycle(dist, src)
             trips = np.flatnonzero(ok & (o >= src[0]) & (o <= src[-1]))

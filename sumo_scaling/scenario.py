@@ -82,8 +82,9 @@ def load_scenario(path: str | Path) -> Scenario:
                 raise InputError(f"{path}: [{key}] must be a table")
             bad = set(value) - allowed
             if bad:
-                raise InputError(f"{path}: unknown key(s) {sorted(bad)} in [{key}]; "
-                                 f"known: {sorted(allowed)}")
+                raise InputError(
+                    f"{path}: unknown key(s) {sorted(bad)} in [{key}]; known: {sorted(allowed)}"
+                )
 
     def rel(v: str | None) -> Path | None:
         return None if v is None else (base / v).resolve()
@@ -112,19 +113,31 @@ def load_scenario(path: str | Path) -> Scenario:
     name = str(doc.get("name", path.stem))
     out_dir = rel(doc.get("output", {}).get("dir")) or (Path.cwd() / "results" / name)
     return Scenario(
-        path=path, name=name, osm=rel(network.get("osm")), net=rel(network.get("net")),
-        netconvert_config=rel(network.get("netconvert_config")), boundary=rel(network.get("boundary")),
-        trip_files=[rel(f) for f in files], columns=dict(trips.get("columns", {})), config=config,
-        out_dir=out_dir, raw=doc,
+        path=path,
+        name=name,
+        osm=rel(network.get("osm")),
+        net=rel(network.get("net")),
+        netconvert_config=rel(network.get("netconvert_config")),
+        boundary=rel(network.get("boundary")),
+        trip_files=[rel(f) for f in files],
+        columns=dict(trips.get("columns", {})),
+        config=config,
+        out_dir=out_dir,
+        raw=doc,
     )
 
 
-def run_scenario(scenario: Scenario | str | Path, out_dir: str | Path | None = None,
-                 progress: bool = False, plots: bool = True) -> tuple[Calibration, dict]:
+def run_scenario(
+    scenario: Scenario | str | Path,
+    out_dir: str | Path | None = None,
+    progress: bool = False,
+    plots: bool = True,
+) -> tuple[Calibration, dict]:
     """Build the network, calibrate and write all outputs of a scenario."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     net = sc.network_file()
-    cal = calibrate(net, sc.trip_files, sc.config, boundary=sc.boundary, columns=sc.columns,
-                    progress=progress)
+    cal = calibrate(
+        net, sc.trip_files, sc.config, boundary=sc.boundary, columns=sc.columns, progress=progress
+    )
     written = write_outputs(cal, out_dir or sc.out_dir, plots=plots)
     return cal, written

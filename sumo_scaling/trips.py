@@ -1,8 +1,9 @@
 """Read recorded taxi trips (CSV, CSV.gz, Parquet) in chunks and clean them.
 
 Every dropped row is counted under one reason, the first that applies, in this order:
-``malformed_row`` (a CSV line with the wrong number of fields), ``missing_or_unparsable``, ``zero_coordinates``, ``invalid_local_time``, ``dropoff_not_after_pickup``,
-``speed_out_of_range`` (recorded distance / duration outside the speed range), ``outside_network_area``,
+``malformed_row`` (a CSV line with the wrong number of fields), ``missing_or_unparsable``,
+``zero_coordinates``, ``invalid_local_time``, ``dropoff_not_after_pickup``, ``speed_out_of_range``
+(recorded distance / duration outside the speed range), ``outside_network_area``,
 ``outside_boundary``. Matching and routing add ``unmatched``, ``unroutable`` and
 ``path_speed_above_max`` (see :mod:`sumo_scaling.matching` and :mod:`sumo_scaling.routing`).
 """
@@ -40,8 +41,14 @@ TLC_2016_COLUMNS: dict[str, str] = {
     "dropoff_lat": "dropoff_latitude",
 }
 REASONS_READ = (
-    "malformed_row", "missing_or_unparsable", "zero_coordinates", "invalid_local_time", "dropoff_not_after_pickup",
-    "speed_out_of_range", "outside_network_area", "outside_boundary",
+    "malformed_row",
+    "missing_or_unparsable",
+    "zero_coordinates",
+    "invalid_local_time",
+    "dropoff_not_after_pickup",
+    "speed_out_of_range",
+    "outside_network_area",
+    "outside_boundary",
 )
 
 
@@ -57,7 +64,7 @@ class TripFilter:
 
 
 def load_boundary(path: str | Path) -> list[np.ndarray]:
-    """Rings (lon/lat arrays) of the polygons in a GeoJSON file (Polygon, MultiPolygon, collections)."""
+    """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON file."""
     path = require_file(path, "boundary file")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -121,6 +128,7 @@ def _batches(
             raise InputError(f"{path}: missing column(s) {missing}; it has {pf.schema_arrow.names}")
         yield from pf.iter_batches(batch_size=500_000, columns=needed)
         return
+
     def skip_malformed(row) -> str:
         dropped["malformed_row"] += 1
         return "skip"
@@ -135,7 +143,8 @@ def _batches(
             read_options=pacsv.ReadOptions(block_size=block_bytes),
             parse_options=pacsv.ParseOptions(invalid_row_handler=skip_malformed),
             convert_options=pacsv.ConvertOptions(
-                include_columns=needed, column_types={c: pa.string() for c in needed}),
+                include_columns=needed, column_types={c: pa.string() for c in needed}
+            ),
         )
     except (pa.ArrowInvalid, OSError) as exc:
         raise InputError(f"{path} is not a readable CSV file: {exc}") from None
@@ -159,11 +168,16 @@ def _as_local(t: pd.Series, tz: str) -> pd.Series:
 
 
 def _clean_chunk(
-    df: pd.DataFrame, network: Network, rings: Sequence[np.ndarray] | None, flt: TripFilter,
+    df: pd.DataFrame,
+    network: Network,
+    rings: Sequence[np.ndarray] | None,
+    flt: TripFilter,
     dropped: Counter,
 ) -> pd.DataFrame:
-    num = {k: pd.to_numeric(df[k], errors="coerce").to_numpy(float)
-           for k in ("distance_mi", "pickup_lon", "pickup_lat", "dropoff_lon", "dropoff_lat")}
+    num = {
+        k: pd.to_numeric(df[k], errors="coerce").to_numpy(float)
+        for k in ("distance_mi", "pickup_lon", "pickup_lat", "dropoff_lon", "dropoff_lat")
+    }
     pick = _parse_times(df["pickup_time"])
     drop = _parse_times(df["dropoff_time"])
     keep = np.ones(len(df), bool)
@@ -174,12 +188,23 @@ def _clean_chunk(
         dropped[reason] += int(hit.sum())
         keep &= ~mask
 
-    coords = np.column_stack([num["pickup_lon"], num["pickup_lat"],
-                              num["dropoff_lon"], num["dropoff_lat"]])
-    reject(pick.isna().to_numpy() | drop.isna().to_numpy() | ~np.isfinite(coords).all(axis=1)
-           | ~np.isfinite(num["distance_mi"]) | (num["distance_mi"] < 0), "missing_or_unparsable")
-    reject((np.abs(coords) < 1e-6).any(axis=1) | (np.abs(coords[:, [1, 3]]) > 90).any(axis=1)
-           | (np.abs(coords[:, [0, 2]]) > 180).any(axis=1), "zero_coordinates")
+    coords = np.column_stack(
+        [num["pickup_lon"], num["pickup_lat"], num["dropoff_lon"], num["dropoff_lat"]]
+    )
+    reject(
+        pick.isna().to_numpy()
+        | drop.isna().to_numpy()
+        | ~np.isfinite(coords).all(axis=1)
+        | ~np.isfinite(num["distance_mi"])
+        | (num["distance_mi"] < 0),
+        "missing_or_unparsable",
+    )
+    reject(
+        (np.abs(coords) < 1e-6).any(axis=1)
+        | (np.abs(coords[:, [1, 3]]) > 90).any(axis=1)
+        | (np.abs(coords[:, [0, 2]]) > 180).any(axis=1),
+        "zero_coordinates",
+    )
     local_p = _as_local(pick, flt.timezone)
     local_d = _as_local(drop, flt.timezone)
     reject(local_p.isna().to_numpy() | local_d.isna().to_numpy(), "invalid_local_time")
@@ -189,32 +214,49 @@ def _clean_chunk(
     reject(~(duration_s > 0), "dropoff_not_after_pickup")
     with np.errstate(divide="ignore", invalid="ignore"):
         speed_mph = num["distance_mi"] / (duration_s / 3600.0)
-    reject(~((speed_mph >= flt.min_speed_mph) & (speed_mph <= flt.max_speed_mph)),
-           "speed_out_of_range")
+    reject(
+        ~((speed_mph >= flt.min_speed_mph) & (speed_mph <= flt.max_speed_mph)), "speed_out_of_range"
+    )
     px, py = network.lonlat_to_xy(np.where(keep, coords[:, 0], 0), np.where(keep, coords[:, 1], 0))
     dx, dy = network.lonlat_to_xy(np.where(keep, coords[:, 2], 0), np.where(keep, coords[:, 3], 0))
     x0, y0, x1, y1 = network.conv_boundary
     m = flt.area_margin_m
-    inside_box = ((px >= x0 - m) & (px <= x1 + m) & (py >= y0 - m) & (py <= y1 + m)
-                  & (dx >= x0 - m) & (dx <= x1 + m) & (dy >= y0 - m) & (dy <= y1 + m))
+    inside_box = (
+        (px >= x0 - m)
+        & (px <= x1 + m)
+        & (py >= y0 - m)
+        & (py <= y1 + m)
+        & (dx >= x0 - m)
+        & (dx <= x1 + m)
+        & (dy >= y0 - m)
+        & (dy <= y1 + m)
+    )
     reject(~inside_box, "outside_network_area")
     if rings is not None:
         idx = np.flatnonzero(keep)
-        ok = inside_rings(rings, coords[idx, 0], coords[idx, 1]) & \
-            inside_rings(rings, coords[idx, 2], coords[idx, 3])
+        ok = inside_rings(rings, coords[idx, 0], coords[idx, 1]) & inside_rings(
+            rings, coords[idx, 2], coords[idx, 3]
+        )
         mask = np.zeros(len(df), bool)
         mask[idx[~ok]] = True
         reject(mask, "outside_boundary")
-    out = pd.DataFrame({
-        "source_row": df["source_row"].to_numpy()[keep],
-        "pickup_time": local_p[keep].dt.tz_localize(None).to_numpy("datetime64[s]"),
-        "pickup_utc": utc_p[keep],
-        "duration_s": duration_s[keep],
-        "distance_m": num["distance_mi"][keep] * MILE_M,
-        "pickup_lon": coords[keep, 0], "pickup_lat": coords[keep, 1],
-        "dropoff_lon": coords[keep, 2], "dropoff_lat": coords[keep, 3],
-        "pickup_x": px[keep], "pickup_y": py[keep], "dropoff_x": dx[keep], "dropoff_y": dy[keep],
-    })
+    out = pd.DataFrame(
+        {
+            "source_row": df["source_row"].to_numpy()[keep],
+            "pickup_time": local_p[keep].dt.tz_localize(None).to_numpy("datetime64[s]"),
+            "pickup_utc": utc_p[keep],
+            "duration_s": duration_s[keep],
+            "distance_m": num["distance_mi"][keep] * MILE_M,
+            "pickup_lon": coords[keep, 0],
+            "pickup_lat": coords[keep, 1],
+            "dropoff_lon": coords[keep, 2],
+            "dropoff_lat": coords[keep, 3],
+            "pickup_x": px[keep],
+            "pickup_y": py[keep],
+            "dropoff_x": dx[keep],
+            "dropoff_y": dy[keep],
+        }
+    )
     return out
 
 

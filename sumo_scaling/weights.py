@@ -13,24 +13,37 @@ from .errors import InputError, require_file, write_atomic
 
 
 def write_weight_file(
-    path: str | Path, interval_id: str, edge_id: np.ndarray, begin_s: np.ndarray, period_s: float,
+    path: str | Path,
+    interval_id: str,
+    edge_id: np.ndarray,
+    begin_s: np.ndarray,
+    period_s: float,
     traveltime_s: np.ndarray,
 ) -> Path:
     """One ``<interval>`` per period with the travel time of every edge (``--weight-files``).
 
-    ``traveltime_s`` has shape (periods, edges); begins are seconds from midnight of the simulated day.
+    ``traveltime_s`` has shape (periods, edges); begins are seconds from midnight of the
+    simulated day.
     """
     quoted = [quoteattr(str(e)) for e in edge_id]
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
             fh.write('<?xml version="1.0" encoding="UTF-8"?>\n')
-            fh.write("<!-- travel times by sumo-scaling, for the weight-files option -->\n<meandata>\n")
+            fh.write(
+                "<!-- travel times by sumo-scaling, for the weight-files option -->\n<meandata>\n"
+            )
             for b, row in zip(begin_s, traveltime_s):
-                fh.write(f'    <interval id={quoteattr(interval_id)} begin="{b:.2f}" '
-                         f'end="{b + period_s:.2f}">\n')
-                fh.write("".join(f"        <edge id={q} traveltime=\"{v:.3f}\"/>\n"
-                                 for q, v in zip(quoted, row)))
+                fh.write(
+                    f'    <interval id={quoteattr(interval_id)} begin="{b:.2f}" '
+                    f'end="{b + period_s:.2f}">\n'
+                )
+                fh.write(
+                    "".join(
+                        f'        <edge id={q} traveltime="{v:.3f}"/>\n'
+                        for q, v in zip(quoted, row)
+                    )
+                )
                 fh.write("    </interval>\n")
             fh.write("</meandata>\n")
 
@@ -43,7 +56,7 @@ def write_table(path: str | Path, table: pd.DataFrame) -> Path:
 
 
 def read_weight_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict[str, float]]]:
-    """Intervals of an edgeData file: begins, ends and per interval a mapping edge id -> traveltime."""
+    """Intervals of an edgeData file: begins, ends and per interval edge id -> traveltime."""
     path = require_file(path, "weight file")
     begins, ends, times = [], [], []
     try:
@@ -51,8 +64,13 @@ def read_weight_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dic
             if el.tag == "interval":
                 begins.append(float(el.get("begin")))
                 ends.append(float(el.get("end")))
-                times.append({e.get("id"): float(e.get("traveltime")) for e in el.iter("edge")
-                              if e.get("traveltime") is not None})
+                times.append(
+                    {
+                        e.get("id"): float(e.get("traveltime"))
+                        for e in el.iter("edge")
+                        if e.get("traveltime") is not None
+                    }
+                )
                 el.clear()
     except (ET.ParseError, TypeError, ValueError) as exc:
         raise InputError(f"{path} is not a readable edgeData weight file: {exc}") from None

@@ -29,12 +29,16 @@ def midtown_net(tmp_path_factory) -> Path:
     """The real midtown-Manhattan OSM extract imported with the shipped netconvert options."""
     d = tmp_path_factory.mktemp("midtown")
     src = ROOT / "nets" / "midtown-manhattan"
-    return build_network(src / "midtown-manhattan-drive_2025-01-25.osm.gz", d / "midtown.net.xml.gz",
-                         src / "netconvert.netccfg")
+    return build_network(
+        src / "midtown-manhattan-drive_2025-01-25.osm.gz",
+        d / "midtown.net.xml.gz",
+        src / "netconvert.netccfg",
+    )
 
 
 @pytest.fixture(scope="session")
 def manhattan_net() -> Path:
     src = ROOT / "nets" / "manhattan"
-    return build_network(src / "manhattan_highways_2019-10-26.osm.gz",
-                         config_file=src / "netconvert.netccfg")
+    return build_network(
+        src / "manhattan_highways_2019-10-26.osm.gz", config_file=src / "netconvert.netccfg"
+    )

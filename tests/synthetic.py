@@ -21,36 +21,76 @@ ORIGIN_LONLAT = (-73.99, 40.74)
 MILE_M = 1609.344
 
 
-def geo_grid(path: Path, number: int = 6, length_m: float = 200.0, speed_mps: float = 13.89,
-             jitter_m: float = 25.0, seed: int = 0) -> Path:
+def geo_grid(
+    path: Path,
+    number: int = 6,
+    length_m: float = 200.0,
+    speed_mps: float = 13.89,
+    jitter_m: float = 25.0,
+    seed: int = 0,
+) -> Path:
     """A netgenerate grid with jittered junctions (unique shortest paths), placed in Manhattan.
 
     netgenerate writes no geo-projection; the <location> is replaced by one that puts the grid's
     origin at :data:`ORIGIN_LONLAT` in UTM zone 18.
     """
     prefix = path.with_suffix("")
-    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", str(number),
-                    "--grid.length", str(length_m), "--default.speed", str(speed_mps),
-                    "--no-turnarounds", "--plain-output-prefix", str(prefix),
-                    "-o", str(prefix) + ".gen.xml"], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sumo_binary("netgenerate"),
+            "--grid",
+            "--grid.number",
+            str(number),
+            "--grid.length",
+            str(length_m),
+            "--default.speed",
+            str(speed_mps),
+            "--no-turnarounds",
+            "--plain-output-prefix",
+            str(prefix),
+            "-o",
+            str(prefix) + ".gen.xml",
+        ],
+        check=True,
+        capture_output=True,
+    )
     rng = np.random.default_rng(seed)
     nodes = Path(f"{prefix}.nod.xml")
-    nodes.write_text(re.sub(
-        r'x="([-\d.]+)" y="([-\d.]+)"',
-        lambda m: (f'x="{float(m[1]) + rng.uniform(-jitter_m, jitter_m):.2f}" '
-                   f'y="{float(m[2]) + rng.uniform(-jitter_m, jitter_m):.2f}"'),
-        nodes.read_text()))
+    nodes.write_text(
+        re.sub(
+            r'x="([-\d.]+)" y="([-\d.]+)"',
+            lambda m: (
+                f'x="{float(m[1]) + rng.uniform(-jitter_m, jitter_m):.2f}" '
+                f'y="{float(m[2]) + rng.uniform(-jitter_m, jitter_m):.2f}"'
+            ),
+            nodes.read_text(),
+        )
+    )
     raw = path.with_suffix(".raw.xml")
-    subprocess.run([sumo_binary("netconvert"), "-n", str(nodes), "-e", f"{prefix}.edg.xml",
-                    "--no-turnarounds", "-o", str(raw)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sumo_binary("netconvert"),
+            "-n",
+            str(nodes),
+            "-e",
+            f"{prefix}.edg.xml",
+            "--no-turnarounds",
+            "-o",
+            str(raw),
+        ],
+        check=True,
+        capture_output=True,
+    )
     text = raw.read_text()
     conv = re.search(r'convBoundary="([^"]+)"', text)[1]
     x0, y0 = pyproj.Proj(UTM18)(*ORIGIN_LONLAT)
     bx = [float(v) for v in conv.split(",")]
     lon1, lat1 = pyproj.Proj(UTM18)(x0 + bx[2], y0 + bx[3], inverse=True)
-    location = (f'<location netOffset="{-x0:.2f},{-y0:.2f}" convBoundary="{conv}" '
-                f'origBoundary="{ORIGIN_LONLAT[0]},{ORIGIN_LONLAT[1]},{lon1:.6f},{lat1:.6f}" '
-                f'projParameter="{UTM18}"/>')
+    location = (
+        f'<location netOffset="{-x0:.2f},{-y0:.2f}" convBoundary="{conv}" '
+        f'origBoundary="{ORIGIN_LONLAT[0]},{ORIGIN_LONLAT[1]},{lon1:.6f},{lat1:.6f}" '
+        f'projParameter="{UTM18}"/>'
+    )
     path.write_text(re.sub(r"<location [^>]*/>", location, text, count=1))
     return path
 
@@ -59,8 +99,19 @@ def shortest_routes(net_file: Path, pairs: list[tuple[str, str]]) -> list[tuple[
     """(edges, length incl. junctions) of the shortest-distance route of each pair, by libsumo."""
     import libsumo
 
-    libsumo.start([sumo_binary("sumo"), "-n", str(net_file), "--weights.minor-penalty", "0",
-                   "--weights.turnaround-penalty", "0", "--no-step-log", "--no-warnings"])
+    libsumo.start(
+        [
+            sumo_binary("sumo"),
+            "-n",
+            str(net_file),
+            "--weights.minor-penalty",
+            "0",
+            "--weights.turnaround-penalty",
+            "0",
+            "--no-step-log",
+            "--no-warnings",
+        ]
+    )
     try:
         for e in libsumo.edge.getIDList():
             lane = f"{e}_0"
@@ -74,9 +125,11 @@ def shortest_routes(net_file: Path, pairs: list[tuple[str, str]]) -> list[tuple[
         libsumo.close()
 
 
-def point_on_edge(net: Network, edge: int, pos_m: float, side_m: float = 1.0) -> tuple[float, float]:
+def point_on_edge(
+    net: Network, edge: int, pos_m: float, side_m: float = 1.0
+) -> tuple[float, float]:
     """Network x/y at ``pos_m`` along an edge, ``side_m`` to the right of its direction."""
-    pts = net.shape_xy[net.shape_start[edge]:net.shape_start[edge + 1]]
+    pts = net.shape_xy[net.shape_start[edge] : net.shape_start[edge + 1]]
     seg = np.hypot(*np.diff(pts, axis=0).T)
     s = pos_m * seg.sum() / net.length_m[edge]
     i = min(int(np.searchsorted(np.cumsum(seg), s)), len(seg) - 1)
@@ -87,8 +140,14 @@ def point_on_edge(net: Network, edge: int, pos_m: float, side_m: float = 1.0) ->
 
 
 def make_trips(
-    net_file: Path, factor: np.ndarray, n_trips: int, seed: int = 0, noise_sd: float = 0.0,
-    start: str = "2016-06-09 08:00:00", spread_s: float = 1500.0, min_edges: int = 2,
+    net_file: Path,
+    factor: np.ndarray,
+    n_trips: int,
+    seed: int = 0,
+    noise_sd: float = 0.0,
+    start: str = "2016-06-09 08:00:00",
+    spread_s: float = 1500.0,
+    min_edges: int = 2,
 ) -> tuple[pd.DataFrame, Network]:
     """TLC-style trips between random edge positions with durations from ``factor`` (per edge).
 
@@ -121,15 +180,20 @@ def make_trips(
         dx, dy = point_on_edge(net, b, pd_[k])
         (plon, dlon), (plat, dlat) = net.xy_to_lonlat(np.array([px, dx]), np.array([py, dy]))
         pick = t0 + pd.Timedelta(seconds=float(rng.uniform(0, spread_s)))
-        rows.append({
-            "VendorID": 1,
-            "tpep_pickup_datetime": pick.strftime("%Y-%m-%d %H:%M:%S"),
-            "tpep_dropoff_datetime": (pick + pd.Timedelta(seconds=round(duration))
-                                      ).strftime("%Y-%m-%d %H:%M:%S"),
-            "passenger_count": 1,
-            "trip_distance": round(dist / MILE_M, 4),
-            "pickup_longitude": plon, "pickup_latitude": plat,
-            "dropoff_longitude": dlon, "dropoff_latitude": dlat,
-            "true_duration_s": duration,
-        })
+        rows.append(
+            {
+                "VendorID": 1,
+                "tpep_pickup_datetime": pick.strftime("%Y-%m-%d %H:%M:%S"),
+                "tpep_dropoff_datetime": (pick + pd.Timedelta(seconds=round(duration))).strftime(
+                    "%Y-%m-%d %H:%M:%S"
+                ),
+                "passenger_count": 1,
+                "trip_distance": round(dist / MILE_M, 4),
+                "pickup_longitude": plon,
+                "pickup_latitude": plat,
+                "dropoff_longitude": dlon,
+                "dropoff_latitude": dlat,
+                "true_duration_s": duration,
+            }
+        )
     return pd.DataFrame(rows), net

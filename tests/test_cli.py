@@ -8,14 +8,24 @@ from synthetic import make_trips
 
 from sumo_scaling.network import load_network, sumo_binary
 
-SUMMARY_KEYS = {"n_trips_read", "n_trips_used", "dropped", "distance_offset", "methods",
-                "timings_s"}
+SUMMARY_KEYS = {
+    "n_trips_read",
+    "n_trips_used",
+    "dropped",
+    "distance_offset",
+    "methods",
+    "timings_s",
+}
 STAT_KEYS = {"p5_s", "p25_s", "p50_s", "p75_s", "p95_s", "max_s", "exact_share", "n"}
 
 
 def cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "sumo_scaling.cli", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "sumo_scaling.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+    )
 
 
 def _check_outputs(out, methods=("mfm", "ssm", "asm")):
@@ -45,10 +55,21 @@ def midtown_trips(midtown_net, tmp_path_factory):
 
 def test_calibrate_end_to_end_from_osm(root, midtown_trips, tmp_path):
     osm = tmp_path / "midtown.osm.gz"
-    osm.write_bytes((root / "nets/midtown-manhattan/midtown-manhattan-drive_2025-01-25.osm.gz")
-                    .read_bytes())
-    proc = cli("calibrate", "--net", osm, "--trips", midtown_trips, "--folds", "3", "--quiet",
-               "--out", tmp_path / "out")
+    osm.write_bytes(
+        (root / "nets/midtown-manhattan/midtown-manhattan-drive_2025-01-25.osm.gz").read_bytes()
+    )
+    proc = cli(
+        "calibrate",
+        "--net",
+        osm,
+        "--trips",
+        midtown_trips,
+        "--folds",
+        "3",
+        "--quiet",
+        "--out",
+        tmp_path / "out",
+    )
     assert proc.returncode == 0, proc.stderr
     summary = _check_outputs(tmp_path / "out")
     assert summary["n_trips_used"] >= 0.95 * summary["n_trips_read"]
@@ -59,7 +80,9 @@ def test_calibrate_end_to_end_from_osm(root, midtown_trips, tmp_path):
 
 
 def test_net_command(root, tmp_path):
-    proc = cli("net", root / "nets/west-oakland/west-oakland.osm.gz", "-o", tmp_path / "wo.net.xml.gz")
+    proc = cli(
+        "net", root / "nets/west-oakland/west-oakland.osm.gz", "-o", tmp_path / "wo.net.xml.gz"
+    )
     assert proc.returncode == 0, proc.stderr
     assert "edges" in proc.stdout and (tmp_path / "wo.net.xml.gz").is_file()
 
@@ -75,27 +98,81 @@ def _assert_clean_error(proc, *words):
 
 def test_bad_input_gives_one_line_and_exit_2(midtown_net, midtown_trips, tmp_path):
     out = tmp_path / "o"
-    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", tmp_path / "nope.csv",
-                            "--out", out, "-q"), "trip file not found", "nope.csv")
-    _assert_clean_error(cli("calibrate", "--net", tmp_path / "none.net.xml", "--trips",
-                            midtown_trips, "--out", out, "-q"), "network file not found")
+    _assert_clean_error(
+        cli(
+            "calibrate", "--net", midtown_net, "--trips", tmp_path / "nope.csv", "--out", out, "-q"
+        ),
+        "trip file not found",
+        "nope.csv",
+    )
+    _assert_clean_error(
+        cli(
+            "calibrate",
+            "--net",
+            tmp_path / "none.net.xml",
+            "--trips",
+            midtown_trips,
+            "--out",
+            out,
+            "-q",
+        ),
+        "network file not found",
+    )
     empty = tmp_path / "empty.csv"
     empty.write_text("")
-    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", empty, "--out", out,
-                            "-q"), "empty.csv", "empty")
+    _assert_clean_error(
+        cli("calibrate", "--net", midtown_net, "--trips", empty, "--out", out, "-q"),
+        "empty.csv",
+        "empty",
+    )
     wrong = tmp_path / "wrong.csv"
     wrong.write_text("a,b,c\n1,2,3\n")
-    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", wrong, "--out", out,
-                            "-q"), "wrong.csv", "missing column")
-    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", midtown_trips,
-                            "--methods", "mfm,xyz", "--out", out, "-q"), "unknown method", "xyz")
+    _assert_clean_error(
+        cli("calibrate", "--net", midtown_net, "--trips", wrong, "--out", out, "-q"),
+        "wrong.csv",
+        "missing column",
+    )
+    _assert_clean_error(
+        cli(
+            "calibrate",
+            "--net",
+            midtown_net,
+            "--trips",
+            midtown_trips,
+            "--methods",
+            "mfm,xyz",
+            "--out",
+            out,
+            "-q",
+        ),
+        "unknown method",
+        "xyz",
+    )
     plain = tmp_path / "plain.net.xml"
-    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "-o", str(plain)],
-                   check=True, capture_output=True)
-    _assert_clean_error(cli("calibrate", "--net", plain, "--trips", midtown_trips, "--out", out,
-                            "-q"), "no geo-projection")
-    _assert_clean_error(cli("calibrate", "--net", midtown_net, "--trips", midtown_trips,
-                            "--period-min", "7", "--out", out, "-q"), "divide 1440")
+    subprocess.run(
+        [sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "-o", str(plain)],
+        check=True,
+        capture_output=True,
+    )
+    _assert_clean_error(
+        cli("calibrate", "--net", plain, "--trips", midtown_trips, "--out", out, "-q"),
+        "no geo-projection",
+    )
+    _assert_clean_error(
+        cli(
+            "calibrate",
+            "--net",
+            midtown_net,
+            "--trips",
+            midtown_trips,
+            "--period-min",
+            "7",
+            "--out",
+            out,
+            "-q",
+        ),
+        "divide 1440",
+    )
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text('[network]\nosm = "x.osm"\n[calibration]\nperiod = 30\n')
     _assert_clean_error(cli("run", bad_toml), "unknown key", "period")
@@ -103,8 +180,9 @@ def test_bad_input_gives_one_line_and_exit_2(midtown_net, midtown_trips, tmp_pat
 
 
 def test_june_burst_scenario(root, tmp_path):
-    proc = cli("run", root / "scenarios/manhattan-2016-06-09.toml", "--out", tmp_path / "june",
-               "-q")
+    proc = cli(
+        "run", root / "scenarios/manhattan-2016-06-09.toml", "--out", tmp_path / "june", "-q"
+    )
     assert proc.returncode == 0, proc.stderr
     summary = _check_outputs(tmp_path / "june")
     assert summary["n_trips_read"] == 998

@@ -58,16 +58,23 @@ def test_every_output_factor_respects_the_bounds(grid_net, tmp_path):
 
 def test_fill_rules_hand_checked():
     # edges x cells: cells A, B, C
-    cells = sp.csr_matrix(np.array([
-        [1, 0, 0],  # e0 observed, x=2, in A
-        [1, 1, 0],  # e1 observed, x=4, in A and B: keeps its own factor
-        [1, 0, 0],  # e2 unobserved in A -> mean(A) = 3
-        [1, 1, 0],  # e3 unobserved in A and B -> mean(3, 4) = 3.5
-        [0, 0, 1],  # e4 unobserved in C, which has no observed edge -> mean of all = 3
-        [0, 1, 1],  # e5 unobserved in B and C -> B only = 4
-    ], float))
-    fit = Fit(np.array([2.0, 4.0, np.nan, np.nan, np.nan, np.nan]),
-              np.array([True, True, False, False, False, False]))
+    cells = sp.csr_matrix(
+        np.array(
+            [
+                [1, 0, 0],  # e0 observed, x=2, in A
+                [1, 1, 0],  # e1 observed, x=4, in A and B: keeps its own factor
+                [1, 0, 0],  # e2 unobserved in A -> mean(A) = 3
+                [1, 1, 0],  # e3 unobserved in A and B -> mean(3, 4) = 3.5
+                [0, 0, 1],  # e4 unobserved in C, which has no observed edge -> mean of all = 3
+                [0, 1, 1],  # e5 unobserved in B and C -> B only = 4
+            ],
+            float,
+        )
+    )
+    fit = Fit(
+        np.array([2.0, 4.0, np.nan, np.nan, np.nan, np.nan]),
+        np.array([True, True, False, False, False, False]),
+    )
     out = fill(fit, cells, np.full(6, 100.0))
     np.testing.assert_allclose(out.factor, [2.0, 4.0, 3.0, 3.5, 3.0, 4.0])
     np.testing.assert_array_equal(out.observed, fit.observed)
@@ -76,8 +83,9 @@ def test_fill_rules_hand_checked():
     assert capped.factor[2] == 2.5
 
 
-@pytest.mark.parametrize("method,solvers", [("ssm", ("clarabel", "cvxpy")),
-                                            ("asm", ("highs", "cvxpy"))])
+@pytest.mark.parametrize(
+    "method,solvers", [("ssm", ("clarabel", "cvxpy")), ("asm", ("highs", "cvxpy"))]
+)
 def test_solvers_agree_on_the_objective(method, solvers):
     rng = np.random.default_rng(0)
     a = sp.random(60, 40, density=0.15, random_state=1, format="csr")

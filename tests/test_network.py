@@ -14,8 +14,11 @@ def test_build_west_oakland_and_cache(root, tmp_path):
     assert build_network(osm, tmp_path / "wo.net.xml.gz") == net_file
     assert net_file.stat().st_mtime_ns == stamp, "unchanged inputs must reuse the cached network"
     cfg = tmp_path / "changed.netccfg"
-    cfg.write_text((root / "nets" / "west-oakland" / "netconvert.netccfg").read_text()
-                   .replace('<geometry.remove value="true"/>', ""))
+    cfg.write_text(
+        (root / "nets" / "west-oakland" / "netconvert.netccfg")
+        .read_text()
+        .replace('<geometry.remove value="true"/>', "")
+    )
     build_network(osm, tmp_path / "wo.net.xml.gz", cfg)
     assert net_file.stat().st_mtime_ns != stamp, "changed options must rebuild"
     net = load_network(net_file)
@@ -47,8 +50,11 @@ def test_edge_cells_cover_shapes(grid_net):
 
 def test_network_without_projection_is_rejected(tmp_path):
     raw = tmp_path / "plain.net.xml"
-    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "-o", str(raw)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "-o", str(raw)],
+        check=True,
+        capture_output=True,
+    )
     with pytest.raises(InputError, match="no geo-projection"):
         load_network(raw)
 

@@ -27,7 +27,7 @@ def test_router_lengths_equal_libsumo_findroute(midtown_net):
     np.testing.assert_array_equal(routes.ok, reachable)
     np.testing.assert_allclose(routes.distance_m[reachable], ref_len[reachable], atol=0.05)
     same_edges = [
-        list(net.edge_id[routes.edges[routes.ptr[i]:routes.ptr[i + 1]]]) == ref[i][0]
+        list(net.edge_id[routes.edges[routes.ptr[i] : routes.ptr[i + 1]]]) == ref[i][0]
         for i in np.flatnonzero(reachable)
     ]
     assert np.mean(same_edges) > 0.95  # the rest are ties of equal length
@@ -42,7 +42,7 @@ def test_same_edge_forward_and_loop(grid_net):
     assert routes.distance_m[0] == np.float64(90.0)
     # going backwards on one edge means driving around a block: longer than the edge itself
     assert routes.distance_m[1] > length
-    loop = routes.edges[routes.ptr[1]:routes.ptr[2]]
+    loop = routes.edges[routes.ptr[1] : routes.ptr[2]]
     assert loop[0] == e and loop[-1] == e and len(loop) >= 4
     m = routes.matrix(net.n_edges)
     np.testing.assert_allclose(m[0].sum(), 90.0 / length)

@@ -32,38 +32,68 @@ def test_each_bad_kind_is_dropped_with_its_reason(good, grid_net, tmp_path):
     by = np.array([y0 - 600, y0 - 600, y0 + 700, y1 + 600, y1 + 600])
     blon, blat = net.xy_to_lonlat(bx, by)
     boundary = tmp_path / "b.geojson"
-    boundary.write_text(json.dumps({"type": "Polygon", "coordinates": [
-        [[float(a), float(b)] for a, b in zip(blon, blat)] + [[float(blon[0]), float(blat[0])]]]}))
+    boundary.write_text(
+        json.dumps(
+            {
+                "type": "Polygon",
+                "coordinates": [
+                    [[float(a), float(b)] for a, b in zip(blon, blat)]
+                    + [[float(blon[0]), float(blat[0])]]
+                ],
+            }
+        )
+    )
     corner_lon, corner_lat = net.xy_to_lonlat(np.array([x1 - 5]), np.array([y0 + 5]))
     off_lon, off_lat = net.xy_to_lonlat(np.array([(x0 + x1) / 2]), np.array([y1 + 300]))
     far_lon, far_lat = net.xy_to_lonlat(np.array([x1 + 1200]), np.array([y1 + 300]))
     ends = net.shape_xy[np.argsort(net.shape_xy.sum(axis=1))[[5, -5]]]
     (lon0, fast_lon), (lat0, fast_lat) = net.xy_to_lonlat(ends[:, 0], ends[:, 1])
-    bad = pd.DataFrame([
-        _row(df, tpep_pickup_datetime="not a time"),
-        _row(df, pickup_longitude=0.0),
-        _row(df, tpep_pickup_datetime="2016-03-13 02:30:00",
-             tpep_dropoff_datetime="2016-03-13 03:40:00"),
-        _row(df, tpep_dropoff_datetime=df.iloc[0].tpep_pickup_datetime),
-        _row(df, trip_distance=30.0),
-        _row(df, dropoff_longitude=float(far_lon[0]), dropoff_latitude=float(far_lat[0])),
-        _row(df, dropoff_longitude=float(corner_lon[0]), dropoff_latitude=float(corner_lat[0])),
-        _row(df, dropoff_longitude=float(off_lon[0]), dropoff_latitude=float(off_lat[0])),
-        _row(df, pickup_longitude=lon0, pickup_latitude=lat0, dropoff_longitude=fast_lon,
-             dropoff_latitude=fast_lat, tpep_pickup_datetime="2016-06-09 08:10:00",
-             tpep_dropoff_datetime="2016-06-09 08:11:00", trip_distance=0.3),
-    ])
+    bad = pd.DataFrame(
+        [
+            _row(df, tpep_pickup_datetime="not a time"),
+            _row(df, pickup_longitude=0.0),
+            _row(
+                df,
+                tpep_pickup_datetime="2016-03-13 02:30:00",
+                tpep_dropoff_datetime="2016-03-13 03:40:00",
+            ),
+            _row(df, tpep_dropoff_datetime=df.iloc[0].tpep_pickup_datetime),
+            _row(df, trip_distance=30.0),
+            _row(df, dropoff_longitude=float(far_lon[0]), dropoff_latitude=float(far_lat[0])),
+            _row(df, dropoff_longitude=float(corner_lon[0]), dropoff_latitude=float(corner_lat[0])),
+            _row(df, dropoff_longitude=float(off_lon[0]), dropoff_latitude=float(off_lat[0])),
+            _row(
+                df,
+                pickup_longitude=lon0,
+                pickup_latitude=lat0,
+                dropoff_longitude=fast_lon,
+                dropoff_latitude=fast_lat,
+                tpep_pickup_datetime="2016-06-09 08:10:00",
+                tpep_dropoff_datetime="2016-06-09 08:11:00",
+                trip_distance=0.3,
+            ),
+        ]
+    )
     path = tmp_path / "mixed.csv"
     pd.concat([df, bad]).to_csv(path, index=False)
     with open(path, "a") as fh:
         fh.write("1,2,3\n")  # malformed line
-    cal = calibrate(net, path, CalibrationConfig(methods=("mfm",), folds=0, jobs=1),
-                    boundary=boundary)
+    cal = calibrate(
+        net, path, CalibrationConfig(methods=("mfm",), folds=0, jobs=1), boundary=boundary
+    )
     dropped = cal.summary["dropped"]
-    expected = {"malformed_row": 1, "missing_or_unparsable": 1, "zero_coordinates": 1,
-                "invalid_local_time": 1, "dropoff_not_after_pickup": 1, "speed_out_of_range": 1,
-                "outside_network_area": 1, "outside_boundary": 1, "unmatched": 1,
-                "path_speed_above_max": 1}
+    expected = {
+        "malformed_row": 1,
+        "missing_or_unparsable": 1,
+        "zero_coordinates": 1,
+        "invalid_local_time": 1,
+        "dropoff_not_after_pickup": 1,
+        "speed_out_of_range": 1,
+        "outside_network_area": 1,
+        "outside_boundary": 1,
+        "unmatched": 1,
+        "path_speed_above_max": 1,
+    }
     for reason, n in expected.items():
         assert dropped[reason] == n, (reason, dropped)
     assert cal.summary["n_trips_read"] == len(df) + len(bad) + 1
@@ -72,8 +102,12 @@ def test_each_bad_kind_is_dropped_with_its_reason(good, grid_net, tmp_path):
 
 def test_dst_switch_gives_the_real_duration(good, tmp_path):
     df, net = good
-    row = _row(df, tpep_pickup_datetime="2016-03-13 01:50:00",
-               tpep_dropoff_datetime="2016-03-13 03:10:00", trip_distance=3.0)
+    row = _row(
+        df,
+        tpep_pickup_datetime="2016-03-13 01:50:00",
+        tpep_dropoff_datetime="2016-03-13 03:10:00",
+        trip_distance=3.0,
+    )
     path = tmp_path / "dst.csv"
     pd.DataFrame([row]).to_csv(path, index=False)
     trips, dropped = read_trips(path, net)

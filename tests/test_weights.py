@@ -26,14 +26,26 @@ def slow_east(grid_net, tmp_path_factory):
 
 
 def _route(net_file, trips_file, out, weights=None):
-    cmd = [sumo_binary("duarouter"), "-n", str(net_file), "--route-files", str(trips_file),
-           "-o", str(out), "--no-step-log", "--ignore-errors", "false"]
+    cmd = [
+        sumo_binary("duarouter"),
+        "-n",
+        str(net_file),
+        "--route-files",
+        str(trips_file),
+        "-o",
+        str(out),
+        "--no-step-log",
+        "--ignore-errors",
+        "false",
+    ]
     if weights:
         cmd += ["--weight-files", str(weights)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "Warning" not in proc.stderr and "Error" not in proc.stderr, proc.stderr
-    return {v.get("id"): v.find("route").get("edges") for v in ET.parse(out).getroot().iter("vehicle")}
+    return {
+        v.get("id"): v.find("route").get("edges") for v in ET.parse(out).getroot().iter("vehicle")
+    }
 
 
 def test_duarouter_accepts_weights_and_routes_change(grid_net, slow_east, tmp_path):
@@ -41,25 +53,38 @@ def test_duarouter_accepts_weights_and_routes_change(grid_net, slow_east, tmp_pa
     net = cal.network
     rng = np.random.default_rng(0)
     begin = cal.begin_s[0]
-    lines = ['<routes>']
+    lines = ["<routes>"]
     pairs = [(a, b) for a in range(net.n_edges) for b in range(net.n_edges) if a != b]
     for k, i in enumerate(rng.choice(len(pairs), 80, replace=False)):
         a, b = pairs[i]
-        lines.append(f'  <trip id="t{k}" depart="{begin + k:.1f}" from="{net.edge_id[a]}" '
-                     f'to="{net.edge_id[b]}"/>')
+        lines.append(
+            f'  <trip id="t{k}" depart="{begin + k:.1f}" from="{net.edge_id[a]}" '
+            f'to="{net.edge_id[b]}"/>'
+        )
     lines.append("</routes>")
     trips_file = tmp_path / "t.trips.xml"
     trips_file.write_text("\n".join(lines))
     east = set(net.edge_id[net.centroid_xy[:, 0] > 450])
 
     def east_km(routes):
-        return sum(net.length_m[net.index([e])[0]] for r in routes.values() for e in r.split()
-                   if e in east) / 1000
+        return (
+            sum(
+                net.length_m[net.index([e])[0]]
+                for r in routes.values()
+                for e in r.split()
+                if e in east
+            )
+            / 1000
+        )
 
     free = _route(grid_net, trips_file, tmp_path / "free.rou.xml")
     for method in ("mfm", "ssm", "asm"):
-        scaled = _route(grid_net, trips_file, tmp_path / f"{method}.rou.xml",
-                        d / "out" / f"weights_{method}.xml")
+        scaled = _route(
+            grid_net,
+            trips_file,
+            tmp_path / f"{method}.rou.xml",
+            d / "out" / f"weights_{method}.xml",
+        )
         assert scaled.keys() == free.keys()
         if method != "mfm":
             assert sum(free[k] != scaled[k] for k in free) >= 5, method
@@ -74,8 +99,17 @@ def test_libsumo_loads_weights_into_adapted_traveltime(grid_net, slow_east):
     begins, ends, times = read_weight_file(d / "out" / "weights_ssm.xml")
     np.testing.assert_allclose(begins, cal.begin_s)
     assert len(times[0]) == cal.network.n_edges
-    libsumo.start([sumo_binary("sumo"), "-n", str(grid_net), "--weight-files",
-                   str(d / "out" / "weights_ssm.xml"), "--no-step-log", "--no-warnings"])
+    libsumo.start(
+        [
+            sumo_binary("sumo"),
+            "-n",
+            str(grid_net),
+            "--weight-files",
+            str(d / "out" / "weights_ssm.xml"),
+            "--no-step-log",
+            "--no-warnings",
+        ]
+    )
     try:
         t = float(begins[0]) + 10
         got = np.array([libsumo.edge.getAdaptedTraveltime(e, t) for e in cal.network.edge_id])
@@ -93,8 +127,13 @@ def test_rerun_gives_identical_bytes(grid_net, slow_east, tmp_path):
     cal, d = slow_east
     again = calibrate(cal.network, d / "trips.csv", cal.config)
     write_outputs(again, tmp_path / "again", plots=True)
-    for name in ("weights_mfm.xml", "weights_ssm.xml", "weights_asm.xml", "factors_ssm.parquet",
-                 "trips.parquet"):
+    for name in (
+        "weights_mfm.xml",
+        "weights_ssm.xml",
+        "weights_asm.xml",
+        "factors_ssm.parquet",
+        "trips.parquet",
+    ):
         assert (tmp_path / "again" / name).read_bytes() == (d / "out" / name).read_bytes(), name
     write_outputs(again, tmp_path / "again2", plots=True)
     for name in ("error_ranges.png", "map_ssm.png", "distances.png"):
@@ -104,9 +143,17 @@ def test_rerun_gives_identical_bytes(grid_net, slow_east, tmp_path):
 def test_factor_table_columns(slow_east):
     cal, d = slow_east
     t = pd.read_parquet(d / "out" / "factors_ssm.parquet")
-    assert list(t.columns) == ["edge_id", "period_begin_s", "factor", "traveltime_s", "speed_kmh",
-                               "observed", "cells"]
+    assert list(t.columns) == [
+        "edge_id",
+        "period_begin_s",
+        "factor",
+        "traveltime_s",
+        "speed_kmh",
+        "observed",
+        "cells",
+    ]
     assert len(t) == cal.network.n_edges * len(cal.begin_s)
-    np.testing.assert_allclose(t.traveltime_s, t.factor * np.tile(cal.network.free_flow_time_s,
-                                                                  len(cal.begin_s)))
+    np.testing.assert_allclose(
+        t.traveltime_s, t.factor * np.tile(cal.network.free_flow_time_s, len(cal.begin_s))
+    )
     assert t.observed.any() and t.cells.str.len().min() > 0

@@ -1,0 +1,266 @@
+"""Speed and memory of the calibration stages on the shipped Manhattan network.
+
+Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
+
+- ``match``: points matched per second;
+- ``route``: trips routed per second, against libsumo ``simulation.findRoute`` on the same pairs;
+- ``fit``: fit time per period against trip count, per method and solver;
+- ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
+  end through the CLI, wall time and peak memory.
+
+Usage: ``python benchmarks/run_benchmarks.py [--sections match,route,fit,day] [--day-folds 0,5]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sumo_scaling.calibrate import CalibrationConfig, calibrate  # noqa: E402
+from sumo_scaling.demand import resample_trips, write_trips_csv  # noqa: E402
+from sumo_scaling.fitting import average_by_key, fit_edges, upper_bounds  # noqa: E402
+from sumo_scaling.matching import Candidates, EdgeMatcher  # noqa: E402
+from sumo_scaling.network import build_network, load_network, sumo_binary  # noqa: E402
+from sumo_scaling.routing import Router  # noqa: E402
+from sumo_scaling.trips import read_trips  # noqa: E402
+
+NET_DIR = ROOT / "nets" / "manhattan"
+BOUNDARY = NET_DIR / "manhattan-boundary.geojson"
+MARCH = ROOT / "scenarios" / "data" / "yellow_tripdata_2016-03_sample.csv.gz"
+
+
+def _day_file(tmp: Path, n: int) -> Path:
+    path = tmp / f"weekday_{n}.csv.gz"
+    if not path.is_file():
+        write_trips_csv(path, resample_trips(pd.read_csv(MARCH), n, seed=1))
+    return path
+
+
+def bench_match(net, trips) -> dict:
+    matcher = EdgeMatcher(net)
+    x = np.concatenate([trips.pickup_x, trips.dropoff_x])
+    y = np.concatenate([trips.pickup_y, trips.dropoff_y])
+    t = time.perf_counter()
+    matcher.candidates(x, y)
+    dt = time.perf_counter() - t
+    return {"points": len(x), "seconds": round(dt, 2), "points_per_s": round(len(x) / dt)}
+
+
+def bench_route(net_file, net, trips, n_findroute: int = 500) -> dict:
+    import libsumo
+
+    rng = np.random.default_rng(0)
+    matcher = EdgeMatcher(net)
+    co = matcher.candidates(trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy())
+    cd = matcher.candidates(trips.dropoff_x.to_numpy(), trips.dropoff_y.to_numpy())
+    ok = co.matched & cd.matched
+    o, d = co.edge[ok, 0], cd.edge[ok, 0]
+    router = Router(net)
+    single = (
+        Candidates(o[:, None], np.zeros((len(o), 1)), np.zeros((len(o), 1))),
+        Candidates(d[:, None], net.length_m[d][:, None], np.zeros((len(d), 1))),
+    )
+    t = time.perf_counter()
+    routes = router.route(*single)
+    dt_single = time.perf_counter() - t
+    cands = tuple(Candidates(c.edge[ok], c.pos_m[ok], c.dist_m[ok]) for c in (co, cd))
+    t = time.perf_counter()
+    router.route(*cands, trips.distance_m.to_numpy()[ok])
+    dt_cand = time.perf_counter() - t
+    sample = rng.choice(len(o), min(n_findroute, len(o)), replace=False)
+    libsumo.start(
+        [
+            sumo_binary("sumo"),
+            "-n",
+            str(net_file),
+            "--weights.minor-penalty",
+            "0",
+            "--weights.turnaround-penalty",
+            "0",
+            "--no-step-log",
+            "--no-warnings",
+        ]
+    )
+    try:
+        for e in libsumo.edge.getIDList():
+            libsumo.edge.adaptTraveltime(e, libsumo.lane.getLength(f"{e}_0"))
+        t = time.perf_counter()
+        lengths = [
+            libsumo.simulation.findRoute(net.edge_id[o[i]], net.edge_id[d[i]]).length
+            for i in sample
+        ]
+        dt_fr = (time.perf_counter() - t) / len(sample)
+    finally:
+        libsumo.close()
+    ref = np.array(lengths, float)
+    mine = routes.distance_m[sample]
+    both = np.isfinite(mine) & (ref > 0)
+    return {
+        "trips": int(len(o)),
+        "batched_single_pair_trips_per_s": round(len(o) / dt_single),
+        "batched_4x4_candidates_trips_per_s": round(len(o) / dt_cand),
+        "findroute_trips_per_s": round(1 / dt_fr, 1),
+        "speedup_single_pair": round(dt_fr * len(o) / dt_single, 1),
+        "speedup_4x4_candidates": round(dt_fr * len(o) / dt_cand, 1),
+        "max_length_difference_m": round(float(np.max(np.abs(mine[both] - ref[both]))), 3),
+        "findroute_sample": int(len(sample)),
+    }
+
+
+def bench_fit(net, day_file) -> list[dict]:
+    cal = calibrate(net, day_file, CalibrationConfig(methods=("mfm",), folds=0), boundary=BOUNDARY)
+    period = cal.trips.period.to_numpy()
+    busiest = np.flatnonzero(period == np.bincount(period).argmax())
+    a_all = cal.route_matrix[busiest]
+    t_all = cal.trips.duration_s.to_numpy()[busiest]
+    key = (cal.trips.origin_edge + "|" + cal.trips.destination_edge).to_numpy()[busiest]
+    upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
+    rows = []
+    for n in (100, 300, 1000, 3000, len(busiest)):
+        a, t = average_by_key(a_all[:n], t_all[:n], key[:n])
+        for method, solver in (
+            ("ssm", "clarabel"),
+            ("ssm", "cvxpy"),
+            ("ssm", "lsq"),
+            ("asm", "highs"),
+            ("asm", "highs-ipm"),
+            ("asm", "cvxpy"),
+        ):
+            if solver == "lsq" and n > 300 or solver == "cvxpy" and n > 3000:
+                continue
+            c = time.perf_counter()
+            fit = fit_edges(method, a, t, net.free_flow_time_s, upper, solver)
+            dt = time.perf_counter() - c
+            r = a @ (np.nan_to_num(fit.factor, nan=1.0) * net.free_flow_time_s) - t
+            loss = np.sum(r**2) if method == "ssm" else np.sum(np.abs(r))
+            rows.append(
+                {
+                    "trips": n,
+                    "observations": a.shape[0],
+                    "observed_edges": int(fit.observed.sum()),
+                    "method": method,
+                    "solver": solver,
+                    "seconds": round(dt, 3),
+                    "objective": float(loss),
+                }
+            )
+            print(f"  fit {method}/{solver} n={n}: {dt:.2f} s", flush=True)
+    return rows
+
+
+def bench_day(day_file, folds: int, tmp: Path) -> dict:
+    out = tmp / f"day_out_{folds}"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t = time.perf_counter()
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sumo_scaling.cli",
+            "calibrate",
+            "--net",
+            str(build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")),
+            "--trips",
+            str(day_file),
+            "--boundary",
+            str(BOUNDARY),
+            "--folds",
+            str(folds),
+            "--out",
+            str(out),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    wall = time.perf_counter() - t
+    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr)
+    summary = json.loads((out / "summary.json").read_text())
+    return {
+        "folds": folds,
+        "rows": summary["n_trips_read"],
+        "trips_used": summary["n_trips_used"],
+        "wall_s": round(wall, 1),
+        "peak_rss_gib": round(max(peak_kib, before) / 2**20, 2),
+        "timings_s": summary["timings_s"],
+        "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sections", default="match,route,fit,day")
+    ap.add_argument("--day-trips", type=int, default=300_000)
+    ap.add_argument("--day-folds", default="0,5")
+    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results.json"))
+    args = ap.parse_args()
+    sections = args.sections.split(",")
+    net_file = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
+    net = load_network(net_file)
+    result: dict = {
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        day_file = _day_file(tmp, args.day_trips)
+        trips, _ = read_trips(day_file, net, BOUNDARY)
+        if "match" in sections:
+            result["match"] = bench_match(net, trips)
+            print("match", result["match"], flush=True)
+        if "route" in sections:
+            result["route"] = bench_route(net_file, net, trips.iloc[:20000])
+            print("route", result["route"], flush=True)
+        if "fit" in sections:
+            result["fit"] = bench_fit(net, day_file)
+        if "day" in sections:
+            result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
+            for r in result["day"]:
+                print("day", r, flush=True)
+    Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    print_table(result)
+
+
+def print_table(result: dict) -> None:
+    print("\n| benchmark | value |\n|---|---|")
+    if "match" in result:
+        print(f"| points matched per second | {result['match']['points_per_s']:,} |")
+    if "route" in result:
+        r = result["route"]
+        one, four = r["batched_single_pair_trips_per_s"], r["batched_4x4_candidates_trips_per_s"]
+        print(f"| trips routed per second, one pair / 4x4 candidates | {one:,} / {four:,} |")
+        print(f"| libsumo findRoute per second | {r['findroute_trips_per_s']} |")
+        print(
+            f"| speed-up over findRoute, one pair / 4x4 candidates | "
+            f"{r['speedup_single_pair']}x / {r['speedup_4x4_candidates']}x |"
+        )
+    for f in result.get("fit", []):
+        print(
+            f"| fit {f['method']}/{f['solver']}, {f['trips']} trips ({f['observations']} OD), "
+            f"{f['observed_edges']} edges | {f['seconds']} s |"
+        )
+    for d in result.get("day", []):
+        print(
+            f"| weekday {d['rows']:,} rows ({d['trips_used']:,} used), {d['folds']} folds | "
+            f"{d['wall_s']} s, peak {d['peak_rss_gib']} GiB |"
+        )
+
+
+if __name__ == "__main__":
+    main()
