@@ -225,7 +225,7 @@ def main() -> None:
             result["match"] = bench_match(net, trips)
             print("match", result["match"], flush=True)
         if "route" in sections:
-            result["route"] = bench_route(net_file, net, trips.iloc[:20000])
+            result["route"] = bench_route(net_file, net, trips)
             print("route", result["route"], flush=True)
         if "fit" in sections:
             result["fit"] = bench_fit(net, day_file)

@@ -17,6 +17,10 @@ from scipy.sparse.csgraph import dijkstra
 from .matching import Candidates
 from .network import Network
 
+#: Slack of the bounded search: routes longer than 2 x recorded distance + this are not examined
+#: unless no shorter candidate pair exists.
+DETOUR_SLACK_M = 2000.0
+
 
 @dataclass(frozen=True)
 class Routes:
@@ -57,10 +61,6 @@ class Router:
             (np.maximum(w, 1e-6), (network.arc_to, network.arc_from)), shape=(n, n)
         )
 
-    def distances(self, sources: np.ndarray, with_predecessors: bool = False):
-        """Dijkstra from each source edge: distance to the end of every edge (source excluded)."""
-        return dijkstra(self.graph, indices=sources, return_predecessors=with_predecessors)
-
     def _cycle(self, dist: np.ndarray, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shortest way from each source edge back onto itself: length and last edge before it."""
         into = self._into[sources]
@@ -82,6 +82,37 @@ class Router:
         net = np.where(fwd, pd_ - po, net)
         loop = same & ~fwd
         return np.where(loop, length[o] - po + cyc[row] - (length[o] - pd_), net)
+
+    def _blocks(self, o: np.ndarray, need_m: np.ndarray, block: int):
+        """Group items by origin edge into Dijkstra blocks of similar search radius.
+
+        Yields ``(sources, limit_m, items, rows)``: ``items[j]`` starts at ``sources[rows[j]]``.
+        """
+        sources, inv = np.unique(o, return_inverse=True)
+        need_src = np.zeros(len(sources))
+        np.maximum.at(need_src, inv, need_m)
+        order = np.argsort(need_src, kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        item_rank = rank[inv]
+        items_sorted = np.argsort(item_rank, kind="stable")
+        ranks_sorted = item_rank[items_sorted]
+        for lo in range(0, len(sources), block):
+            a, b = np.searchsorted(ranks_sorted, [lo, lo + block])
+            items = items_sorted[a:b]
+            src_idx = order[lo : lo + block]
+            yield sources[src_idx], float(need_src[src_idx].max()), items, item_rank[items] - lo
+
+    def _pair_distances(self, o, po, d, pd_, need_m, block, bar) -> np.ndarray:
+        net = np.full(len(o), np.inf)
+        for src, limit, items, rows in self._blocks(o, need_m, block):
+            dist = dijkstra(self.graph, indices=src, limit=limit)
+            cyc, _ = self._cycle(dist, src)
+            net[items] = self._pair_distance(
+                dist, cyc, rows, o[items], po[items], d[items], pd_[items]
+            )
+            _tick(bar, len(src))
+        return net
 
     def route(
         self,
@@ -116,25 +147,22 @@ class Router:
         ti, oi, di, o, d = ti[valid], oi[valid], di[valid], o[valid], d[valid]
         po = origins.pos_m[ti, oi]
         pd_ = destinations.pos_m[ti, di]
-        net = np.full(len(ti), np.inf)
-        sources = np.unique(o)
-        bar = _bar(progress, 2 * len(sources), "route")
-        for lo in range(0, len(sources), block):
-            src = sources[lo : lo + block]
-            dist = self.distances(src)
-            cyc, _ = self._cycle(dist, src)
-            sel = np.flatnonzero((o >= src[0]) & (o <= src[-1]))
-            row = np.searchsorted(src, o[sel])
-            net[sel] = self._pair_distance(dist, cyc, row, o[sel], po[sel], d[sel], pd_[sel])
-            _tick(bar, len(src))
-        # choose per trip: finite, closest to target (shortest where no target)
+        # a pair whose route is longer than 2 * target + slack can never be the closest one, so
+        # each Dijkstra block stops there; trips left without a good pair are searched unbounded
         t = target[ti]
-        score = np.where(np.isfinite(t), np.abs(net - t), net)
-        score = np.where(np.isfinite(net), score, np.inf)
-        order = np.lexsort((net, score, ti))
-        first = np.ones(len(order), bool)
-        first[1:] = ti[order][1:] != ti[order][:-1]
-        best = order[first]
+        need = np.where(np.isfinite(t), 2 * t + DETOUR_SLACK_M + self.network.length_m[d], np.inf)
+        bar = _bar(progress, 2 * len(np.unique(o)), "route")
+        net = self._pair_distances(o, po, d, pd_, need, block, bar)
+        best, score = _choose(ti, net, t)
+        redo_trip = np.ones(n, bool)
+        good = score[best] <= np.where(np.isfinite(t[best]), t[best] + DETOUR_SLACK_M, np.inf)
+        redo_trip[ti[best[good]]] = False
+        redo = np.flatnonzero(redo_trip[ti] & np.isfinite(need))
+        if len(redo):
+            net[redo] = self._pair_distances(
+                o[redo], po[redo], d[redo], pd_[redo], np.full(len(redo), np.inf), block, None
+            )
+            best, score = _choose(ti, net, t)
         best = best[np.isfinite(score[best])]
         ok = np.zeros(n, bool)
         ok[ti[best]] = True
@@ -146,23 +174,25 @@ class Router:
         chosen_o[ti[best]], chosen_d[ti[best]] = o[best], d[best]
         chosen_po[ti[best]], chosen_pd[ti[best]] = po[best], pd_[best]
         dist_m[ti[best]] = net[best]
-        ptr, edges, frac = self._paths(chosen_o, chosen_po, chosen_d, chosen_pd, ok, block, bar)
+        ptr, edges, frac = self._paths(
+            chosen_o, chosen_po, chosen_d, chosen_pd, dist_m, ok, block, bar
+        )
         if bar is not None:
             bar.close()
         return Routes(ok, chosen_o, chosen_po, chosen_d, chosen_pd, dist_m, ptr, edges, frac)
 
-    def _paths(self, o, po, d, pd_, ok, block, bar):
+    def _paths(self, o, po, d, pd_, dist_m, ok, block, bar):
         """Edge sequences of the chosen pairs, from the Dijkstra predecessor trees."""
         length = self.network.length_m
         n = len(o)
         trip_parts, edge_parts, step_parts = [], [], []
-        sources = np.unique(o[ok])
-        for lo in range(0, len(sources), block):
-            src = sources[lo : lo + block]
-            dist, pred = self.distances(src, with_predecessors=True)
+        ok_idx = np.flatnonzero(ok)
+        # the Dijkstra distance to the destination is at most the route plus one edge
+        need = dist_m[ok_idx] + np.maximum(length[o[ok_idx]], length[d[ok_idx]]) + 1.0
+        for src, limit, items, row in self._blocks(o[ok_idx], need, block):
+            dist, pred = dijkstra(self.graph, indices=src, limit=limit, return_predecessors=True)
             _, cyc_pred = self._cycle(dist, src)
-            trips = np.flatnonzero(ok & (o >= src[0]) & (o <= src[-1]))
-            row = np.searchsorted(src, o[trips])
+            trips = ok_idx[items]
             same = o[trips] == d[trips]
             loop = same & (pd_[trips] < po[trips])
             single = same & ~loop
@@ -205,6 +235,16 @@ class Router:
         frac[first_i] = (lo_ - po[tid]) / lo_
         frac[last_i] = np.where(first_i == last_i, (pd_[tid] - po[tid]) / lo_, pd_[tid] / ld_)
         return ptr, ed, np.clip(frac, 0.0, 1.0)
+
+
+def _choose(ti: np.ndarray, net: np.ndarray, target: np.ndarray):
+    """Best pair of each trip: finite, closest to the target (shortest where it has none)."""
+    score = np.where(np.isfinite(target), np.abs(net - target), net)
+    score = np.where(np.isfinite(net), score, np.inf)
+    order = np.lexsort((net, score, ti))
+    first = np.ones(len(order), bool)
+    first[1:] = ti[order][1:] != ti[order][:-1]
+    return order[first], score
 
 
 def _bar(progress: bool, total: int, desc: str):
