@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from sumo_scaling.calibrate import CalibrationConfig, calibrate  # noqa: E402
 from sumo_scaling.demand import resample_trips, write_trips_csv  # noqa: E402
-from sumo_scaling.fitting import average_by_key, fit_edges, upper_bounds  # noqa: E402
+from sumo_scaling.fitting import RsmOptions, average_by_key, fit_period, upper_bounds  # noqa: E402
 from sumo_scaling.matching import Candidates, EdgeMatcher  # noqa: E402
 from sumo_scaling.network import build_network, load_network, sumo_binary  # noqa: E402
 from sumo_scaling.routing import Router  # noqa: E402
@@ -122,43 +122,64 @@ def bench_route(net_file, net, trips, n_findroute: int = 500) -> dict:
 
 
 def bench_fit(net, day_file) -> list[dict]:
+    """Per-period fit time on the busiest period's first n trips, per method and solver."""
     cal = calibrate(net, day_file, CalibrationConfig(methods=("mfm",), folds=0), boundary=BOUNDARY)
     period = cal.trips.period.to_numpy()
     busiest = np.flatnonzero(period == np.bincount(period).argmax())
     a_all = cal.route_matrix[busiest]
     t_all = cal.trips.duration_s.to_numpy()[busiest]
     key = (cal.trips.origin_edge + "|" + cal.trips.destination_edge).to_numpy()[busiest]
+    free = net.free_flow_time_s
     upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
+    cells = cal.edge_cells
+    fixed = RsmOptions(fixed_strength=30.0)
+    cases = (
+        ("ssm", "clarabel", None),
+        ("ssm", "cvxpy", None),
+        ("ssm", "lsq", None),
+        ("asm", "highs", None),
+        ("asm", "highs-ipm", None),
+        ("asm", "cvxpy", None),
+        ("rsm", "clarabel", fixed),
+        ("rsm", "clarabel", RsmOptions()),
+    )
     rows = []
     for n in (100, 300, 1000, 3000, len(busiest)):
-        a, t = average_by_key(a_all[:n], t_all[:n], key[:n])
-        for method, solver in (
-            ("ssm", "clarabel"),
-            ("ssm", "cvxpy"),
-            ("ssm", "lsq"),
-            ("asm", "highs"),
-            ("asm", "highs-ipm"),
-            ("asm", "cvxpy"),
-        ):
+        for method, solver, rsm in cases:
             if solver == "lsq" and n > 300 or solver == "cvxpy" and n > 3000:
                 continue
             c = time.perf_counter()
-            fit = fit_edges(method, a, t, net.free_flow_time_s, upper, solver)
+            fit = fit_period(
+                method,
+                a_all[:n],
+                t_all[:n],
+                key[:n],
+                free,
+                upper,
+                cells,
+                solver,
+                rsm or RsmOptions(),
+            )
             dt = time.perf_counter() - c
-            r = a @ (np.nan_to_num(fit.factor, nan=1.0) * net.free_flow_time_s) - t
-            loss = np.sum(r**2) if method == "ssm" else np.sum(np.abs(r))
+            a, t = average_by_key(a_all[:n], t_all[:n], key[:n])
+            r = a @ (fit.factor * free) - t
+            label = (
+                solver
+                if method != "rsm"
+                else ("clarabel, λ=30" if rsm.fixed_strength else "clarabel, λ by inner CV")
+            )
             rows.append(
                 {
                     "trips": n,
                     "observations": a.shape[0],
                     "observed_edges": int(fit.observed.sum()),
                     "method": method,
-                    "solver": solver,
+                    "solver": label,
                     "seconds": round(dt, 3),
-                    "objective": float(loss),
+                    "objective": float(np.sum(r**2) if method != "asm" else np.sum(np.abs(r))),
                 }
             )
-            print(f"  fit {method}/{solver} n={n}: {dt:.2f} s", flush=True)
+            print(f"  fit {method}/{label} n={n}: {dt:.2f} s", flush=True)
     return rows
 
 

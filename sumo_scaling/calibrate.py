@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 from .errors import InputError, write_text_atomic
 from .evaluation import assign_folds, error_stats
-from .fitting import DEFAULT_SOLVER, METHODS, SOLVERS, average_by_key, fill, fit_edges, upper_bounds
+from .fitting import DEFAULT_SOLVER, METHODS, SOLVERS, RsmOptions, fit_period, upper_bounds
 from .matching import Candidates, EdgeMatcher
 from .network import Network, load_network
 from .periods import assign_periods, validate_period
@@ -47,7 +47,20 @@ class CalibrationConfig:
     match_radius_m: float = 100.0
     match_tolerance_m: float = 30.0
     solvers: Mapping[str, str] = field(default_factory=dict)
+    rsm_strength: float | None = None
+    rsm_strengths: tuple[float, ...] = RsmOptions.strengths
+    rsm_kappa: float = RsmOptions.kappa
+    rsm_inner_folds: int = RsmOptions.inner_folds
     trip_filter: TripFilter = TripFilter()
+
+    def rsm_options(self) -> RsmOptions:
+        return RsmOptions(
+            tuple(self.rsm_strengths),
+            self.rsm_strength,
+            self.rsm_kappa,
+            self.rsm_inner_folds,
+            self.seed + 1,
+        )
 
     def validated(self) -> CalibrationConfig:
         """Check every parameter; raises InputError naming the bad one."""
@@ -65,11 +78,21 @@ class CalibrationConfig:
             raise InputError(
                 f"folds must be 0 (no held-out evaluation) or at least 2, got {self.folds}"
             )
+        strengths = list(self.rsm_strengths) + [self.rsm_strength or 0.0]
+        if not self.rsm_strengths or any(not (v >= 0) for v in strengths):
+            raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
+        if self.rsm_inner_folds < 2 or not self.rsm_kappa > 0:
+            raise InputError("rsm_inner_folds must be at least 2 and rsm_kappa positive")
         for method, solver in self.solvers.items():
             if method not in SOLVERS or solver not in SOLVERS[method]:
                 raise InputError(f"unknown solver {solver!r} for {method!r}: {SOLVERS}")
         return CalibrationConfig(
-            **{**asdict(self), "methods": methods, "trip_filter": self.trip_filter}
+            **{
+                **asdict(self),
+                "methods": methods,
+                "rsm_strengths": tuple(self.rsm_strengths),
+                "trip_filter": self.trip_filter,
+            }
         )
 
 
@@ -109,12 +132,12 @@ def _init_worker(free_s: np.ndarray, upper: np.ndarray, cells: sp.csr_matrix) ->
     _WORKER.update(free=free_s, upper=upper, cells=cells)
 
 
-def _fit_job(job: tuple) -> tuple[tuple, np.ndarray, np.ndarray]:
-    tag, method, solver, a, t_s, key = job
-    a_avg, t_avg = average_by_key(a, t_s, key)
-    fit = fit_edges(method, a_avg, t_avg, _WORKER["free"], _WORKER["upper"], solver)
-    fit = fill(fit, _WORKER["cells"], _WORKER["upper"])
-    return tag, fit.factor, fit.observed
+def _fit_job(job: tuple) -> tuple[tuple, np.ndarray, np.ndarray, float]:
+    tag, method, solver, rsm, a, t_s, key = job
+    fit = fit_period(
+        method, a, t_s, key, _WORKER["free"], _WORKER["upper"], _WORKER["cells"], solver, rsm
+    )
+    return tag, fit.factor, fit.observed, fit.strength
 
 
 def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
@@ -126,8 +149,8 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
     out = {}
     if n_workers <= 1:
         for job in jobs:
-            tag, factor, obs = _fit_job(job)
-            out[tag] = (factor, obs)
+            tag, *res = _fit_job(job)
+            out[tag] = res
             if bar is not None:
                 bar.update(1)
     else:
@@ -138,8 +161,8 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
             initializer=_init_worker,
             initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"]),
         ) as ex:
-            for tag, factor, obs in ex.map(_fit_job, jobs, chunksize=1):
-                out[tag] = (factor, obs)
+            for tag, *res in ex.map(_fit_job, jobs, chunksize=1):
+                out[tag] = res
                 if bar is not None:
                     bar.update(1)
     if bar is not None:
@@ -217,9 +240,17 @@ def _fit_all(
             for f, train in subsets:
                 if len(train) and (f < 0 or len(train) < len(rows)):
                     jobs.append(
-                        ((method, p, f), method, solver, a[train], dur[train], od_key[train])
+                        (
+                            (method, p, f),
+                            method,
+                            solver,
+                            config.rsm_options(),
+                            a[train],
+                            dur[train],
+                            od_key[train],
+                        )
                     )
-    jobs.sort(key=lambda job: (-job[3].nnz, job[0]))
+    jobs.sort(key=lambda job: (-job[4].nnz, job[0]))
     _WORKER.update(free=free, upper=upper, cells=edge_cells)
     n_workers = min(config.jobs or os.cpu_count() or 1, max(1, len(jobs)))
     return _run_jobs(jobs, n_workers, progress)
@@ -309,6 +340,13 @@ def calibrate(
             "in_sample": error_stats(in_s, dur),
             "held_out": error_stats(held, dur),
         }
+        if method == "rsm":
+            chosen = [results[(method, p, -1)][2] for p in range(len(begin_s))]
+            folds_chosen = [v[2] for (m, _, f), v in results.items() if m == method and f >= 0]
+            methods_summary[method]["strength"] = {
+                "in_sample_per_period": chosen,
+                "held_out_folds_median": float(np.median(folds_chosen)) if folds_chosen else None,
+            }
     summary = {
         "n_trips_read": n_read,
         "n_trips_used": int(len(trips)),

@@ -88,6 +88,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         seed=args.seed,
         jobs=args.jobs,
         solvers=_parse_solvers(args.solver),
+        rsm_strength=args.rsm_strength,
         trip_filter=TripFilter(timezone=args.timezone),
     )
     cal = calibrate(
@@ -128,7 +129,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="fit factors from trips and write weight files")
     p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
     p.add_argument("--trips", required=True, nargs="+", help="CSV, CSV.gz or Parquet trip files")
-    p.add_argument("--methods", default="mfm,ssm,asm", help="comma-separated: mfm,ssm,asm")
+    p.add_argument("--methods", default="mfm,ssm,asm", help="comma-separated: mfm,ssm,asm,rsm")
+    p.add_argument(
+        "--rsm-strength",
+        type=float,
+        help="fixed RSM regularisation strength λ (default: chosen by inner cross-validation)",
+    )
     p.add_argument("--period-min", type=float, default=30.0, help="ΔT_scale in minutes")
     p.add_argument("--cell-m", type=float, default=1000.0, help="fill grid cell size Δs_cell")
     p.add_argument("--min-speed-kmh", type=float, default=1.609, help="S_min (1 mph)")

@@ -1,4 +1,4 @@
-"""Per-period travel-time factors: MFM, SSM, ASM, and the fill of edges no route used.
+"""Per-period travel-time factors: MFM, SSM, ASM, RSM, and the fill of edges no route used.
 
 A period's data is a sparse matrix ``A`` (observations x edges) of traversed edge fractions and the
 recorded durations ``t_s``. Every method returns one factor per edge, ``x_e``, with the scaled
@@ -14,13 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-METHODS = ("mfm", "ssm", "asm")
+METHODS = ("mfm", "ssm", "asm", "rsm")
 SOLVERS = {
     "ssm": ("clarabel", "cvxpy", "lsq"),
     "asm": ("highs", "highs-ipm", "cvxpy"),
     "mfm": ("closed-form",),
+    "rsm": ("clarabel",),
 }
-DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs"}
+DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm": "clarabel"}
 
 
 class FitError(RuntimeError):
@@ -29,10 +30,29 @@ class FitError(RuntimeError):
 
 @dataclass(frozen=True)
 class Fit:
-    """Factors of one period: ``factor`` for every edge, ``observed`` where a route used it."""
+    """Factors of one period: ``factor`` for every edge, ``observed`` where a route used it.
+
+    ``strength`` is RSM's regularisation strength λ (NaN for the other methods).
+    """
 
     factor: np.ndarray
     observed: np.ndarray
+    strength: float = float("nan")
+
+
+@dataclass(frozen=True)
+class RsmOptions:
+    """Regularised scaling (RSM): the λ grid searched by inner cross-validation, or one fixed λ.
+
+    ``kappa`` weighs the cell level (cells toward one global factor) against the edge level
+    (edges toward their cells); ``inner_folds`` splits the training trips for choosing λ.
+    """
+
+    strengths: tuple[float, ...] = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
+    fixed_strength: float | None = None
+    kappa: float = 0.1
+    inner_folds: int = 2
+    seed: int = 1
 
 
 def upper_bounds(speed_mps: np.ndarray, min_speed_mps: float) -> np.ndarray:
@@ -112,6 +132,156 @@ def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: n
     return np.asarray(sol.x[:k])
 
 
+def _clarabel_rsm(m, t, lo, hi, b, w_edge, w_cell, strength: float, kappa: float) -> np.ndarray:
+    """min ||m x - t||^2 + λ ||W_e (x - B g)||^2 + λ κ ||W_g (g - μ)||^2 over lo <= x <= hi.
+
+    ``B`` (edges x cells, rows summing to one) averages the factors ``g`` of an edge's cells;
+    ``μ`` is one global factor. Variables of the QP: x, g, μ and the residual vectors r, u, v.
+    """
+    import clarabel
+
+    n, k = m.shape
+    n_cells = b.shape[1]
+    n_var = k + n_cells + 1 + n + k + n_cells
+    p = sp.block_diag(
+        [
+            sp.csc_matrix((k + n_cells + 1, k + n_cells + 1)),
+            2.0 * sp.identity(n),
+            2.0 * strength * sp.identity(k),
+            2.0 * strength * kappa * sp.identity(n_cells),
+        ],
+        format="csc",
+    )
+
+    def zeros(r: int, c: int) -> sp.csc_matrix:
+        return sp.csc_matrix((r, c))
+
+    we, wg = sp.diags(w_edge), sp.diags(w_cell)
+    tail = n + k + n_cells
+    a = sp.vstack(
+        [
+            sp.hstack([m, zeros(n, n_cells + 1), -sp.identity(n), zeros(n, k + n_cells)]),
+            sp.hstack([we, -(we @ b), zeros(k, 1 + n), -sp.identity(k), zeros(k, n_cells)]),
+            sp.hstack(
+                [
+                    zeros(n_cells, k),
+                    wg,
+                    -sp.csc_matrix(w_cell[:, None]),
+                    zeros(n_cells, n + k),
+                    -sp.identity(n_cells),
+                ]
+            ),
+            sp.hstack([-sp.identity(k), zeros(k, n_cells + 1 + tail)]),
+            sp.hstack([sp.identity(k), zeros(k, n_cells + 1 + tail)]),
+        ],
+        format="csc",
+    )
+    rhs = np.concatenate([t, np.zeros(k + n_cells), -lo, hi])
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    cones = [clarabel.ZeroConeT(n + k + n_cells), clarabel.NonnegativeConeT(2 * k)]
+    sol = clarabel.DefaultSolver(p, np.zeros(n_var), a, rhs, cones, settings).solve()
+    if str(sol.status) not in ("Solved", "AlmostSolved"):
+        raise FitError(f"Clarabel (rsm): {sol.status}")
+    return np.asarray(sol.x[:k])
+
+
+def fit_rsm(
+    a: sp.csr_matrix,
+    t_s: np.ndarray,
+    free_time_s: np.ndarray,
+    upper: np.ndarray,
+    edge_cells: sp.csr_matrix,
+    strength: float,
+    kappa: float = 0.1,
+) -> Fit:
+    """RSM with a given λ: edge factors shrunk toward their cells', cells toward a global factor.
+
+    λ = 0 is SSM; a large λ tends to one factor per cell and then to one for the network.
+    Unobserved edges get NaN (see :func:`fill`).
+    """
+    used, m = _columns(a, free_time_s)
+    lo, hi = np.ones(len(used)), upper[used]
+    t = np.asarray(t_s, float)
+    if strength <= 0:
+        x = _clarabel_bounded_lsq(m, t, lo, hi)
+    else:
+        cells = edge_cells[used]
+        cells = cells[:, np.flatnonzero(cells.getnnz(axis=0) > 0)]
+        b = (sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells).tocsc()
+        w_edge = free_time_s[used]
+        w_cell = np.sqrt(b.T @ w_edge**2)
+        x = _clarabel_rsm(m, t, lo, hi, b, w_edge, w_cell, strength, kappa)
+    factor = np.full(len(free_time_s), np.nan)
+    factor[used] = np.clip(x, lo, hi)
+    observed = np.zeros(len(free_time_s), bool)
+    observed[used] = True
+    return Fit(factor, observed, float(strength))
+
+
+def choose_strength(
+    a: sp.csr_matrix,
+    t_s: np.ndarray,
+    od_key: np.ndarray,
+    free_time_s: np.ndarray,
+    upper: np.ndarray,
+    edge_cells: sp.csr_matrix,
+    options: RsmOptions = RsmOptions(),
+) -> float:
+    """λ of the grid chosen by inner cross-validation on these trips.
+
+    The score is the median absolute error on the inner folds; the strongest λ whose score is within
+    a relative ``1/sqrt(n)`` of the best wins (a one-standard-error rule), so that scarce, noisy
+    data lean toward the cell factors. With too few trips to split, the strongest λ.
+    """
+    from .evaluation import assign_folds
+
+    grid = sorted(options.strengths)
+    n = len(t_s)
+    if n < 5 * options.inner_folds:
+        return float(grid[-1])
+    folds = assign_folds(np.zeros(n, np.int64), options.inner_folds, options.seed)
+    err = np.empty((len(grid), n))
+    for f in range(options.inner_folds):
+        train, test = folds != f, folds == f
+        a_avg, t_avg = average_by_key(a[train], t_s[train], od_key[train])
+        for j, strength in enumerate(grid):
+            fit = fill(
+                fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, options.kappa),
+                edge_cells,
+                upper,
+            )
+            err[j, test] = np.abs(a[test] @ (fit.factor * free_time_s) - t_s[test])
+    # the strongest λ within about one standard error (relative 1/sqrt(n)) of the best median
+    score = np.median(err, axis=1)
+    within = np.flatnonzero(score <= score.min() * (1.0 + 1.0 / np.sqrt(n)))
+    return float(grid[within.max()])
+
+
+def fit_period(
+    method: str,
+    a: sp.csr_matrix,
+    t_s: np.ndarray,
+    od_key: np.ndarray,
+    free_time_s: np.ndarray,
+    upper: np.ndarray,
+    edge_cells: sp.csr_matrix,
+    solver: str | None = None,
+    rsm: RsmOptions = RsmOptions(),
+) -> Fit:
+    """Fit one period from its trips: average by origin-destination, fit ``method``, fill."""
+    if method == "rsm":
+        strength = rsm.fixed_strength
+        if strength is None:
+            strength = choose_strength(a, t_s, od_key, free_time_s, upper, edge_cells, rsm)
+        a_avg, t_avg = average_by_key(a, t_s, od_key)
+        fit = fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, rsm.kappa)
+    else:
+        a_avg, t_avg = average_by_key(a, t_s, od_key)
+        fit = fit_edges(method, a_avg, t_avg, free_time_s, upper, solver)
+    return fill(fit, edge_cells, upper)
+
+
 def _solve_asm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, solver: str):
     if solver in ("highs", "highs-ipm"):
         from scipy.optimize import linprog
@@ -156,6 +326,8 @@ def fit_edges(
     solver: str | None = None,
 ) -> Fit:
     """Fit one period with ``method``; unobserved edges get NaN (see :func:`fill`)."""
+    if method == "rsm":
+        raise ValueError("rsm needs the edges' grid cells: use fit_rsm or fit_period")
     if method == "mfm":
         return fit_mfm(a, t_s, free_time_s, upper)
     solver = solver or DEFAULT_SOLVER[method]
@@ -190,4 +362,4 @@ def fill(fit: Fit, edge_cells: sp.csr_matrix, upper: np.ndarray) -> Fit:
     overall = float(fit.factor[obs].mean())
     filled = np.divide(s, c, out=np.full(len(s), overall), where=c > 0)
     factor = np.where(obs, fit.factor, np.clip(filled, 1.0, upper))
-    return Fit(factor, obs)
+    return Fit(factor, obs, fit.strength)

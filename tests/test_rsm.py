@@ -1,0 +1,111 @@
+"""The regularised scaling method (RSM): generalises where SSM and ASM overfit."""
+
+import numpy as np
+import pytest
+from synthetic import geo_grid, make_trips
+
+from sumo_scaling.calibrate import CalibrationConfig, calibrate
+from sumo_scaling.fitting import (
+    RsmOptions,
+    average_by_key,
+    choose_strength,
+    fill,
+    fit_edges,
+    fit_rsm,
+    upper_bounds,
+)
+from sumo_scaling.network import load_network
+
+
+@pytest.fixture(scope="module")
+def big_grid(tmp_path_factory):
+    """8 x 8 jittered grid (224 edges)."""
+    return geo_grid(tmp_path_factory.mktemp("big_grid") / "grid8.net.xml", number=8, seed=3)
+
+
+def _smooth_factors(net):
+    x, y = net.centroid_xy.T
+    return 1.3 + 1.5 * x / x.max() + 0.8 * (y > y.mean())
+
+
+def test_rsm_beats_all_held_out_and_recovers_edges_better(big_grid, tmp_path):
+    net = load_network(big_grid)
+    true = _smooth_factors(net)
+    trips, _ = make_trips(big_grid, true, 120, seed=21, noise_sd=0.12)
+    path = tmp_path / "trips.csv"
+    trips.to_csv(path, index=False)
+    cfg = CalibrationConfig(methods=("mfm", "ssm", "asm", "rsm"), folds=5, jobs=1, cell_m=400.0)
+    cal = calibrate(net, path, cfg)
+    obs = cal.observed[0]
+    assert len(cal.trips) < obs.sum(), "the case of interest: fewer trips than observed edges"
+    held = {m: cal.summary["methods"][m]["held_out"] for m in cfg.methods}
+    for other in ("mfm", "ssm", "asm"):
+        assert held["rsm"]["p50_s"] < held[other]["p50_s"], (other, held)
+    free = net.free_flow_time_s
+    err = {m: np.median(np.abs(cal.factors[m][0][obs] - true[obs]) * free[obs])
+           for m in ("ssm", "rsm")}
+    assert err["rsm"] < err["ssm"], err
+    assert cal.summary["methods"]["rsm"]["strength"]["in_sample_per_period"][0] > 0
+
+
+def _period(grid_file, n, noise, seed, factor=None):
+    net = load_network(grid_file)
+    true = _smooth_factors(net) if factor is None else factor
+    trips, _ = make_trips(grid_file, true, n, seed=seed, noise_sd=noise)
+    from sumo_scaling.matching import EdgeMatcher
+    from sumo_scaling.routing import Router
+
+    m = EdgeMatcher(net)
+    px, py = net.lonlat_to_xy(trips.pickup_longitude, trips.pickup_latitude)
+    dx, dy = net.lonlat_to_xy(trips.dropoff_longitude, trips.dropoff_latitude)
+    routes = Router(net).route(m.candidates(px, py), m.candidates(dx, dy),
+                               trips.trip_distance.to_numpy() * 1609.344)
+    assert routes.ok.all()
+    a = routes.matrix(net.n_edges)
+    t = trips.true_duration_s.to_numpy()
+    key = routes.origin * net.n_edges + routes.destination
+    return net, a, t, key, true
+
+
+def test_strength_vanishes_with_plentiful_exact_trips(grid_net):
+    net = load_network(grid_net)
+    true = np.random.default_rng(7).uniform(1.0, 3.0, net.n_edges)
+    net, a, t, key, _ = _period(grid_net, 900, 0.0, 1, factor=true)
+    cells, _ = net.edge_cells(400.0)
+    upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
+    free = net.free_flow_time_s
+    strength = choose_strength(a, t, key, free, upper, cells)
+    assert strength == 0.0
+    a_avg, t_avg = average_by_key(a, t, key)
+    rsm = fit_rsm(a_avg, t_avg, free, upper, cells, strength)
+    ssm = fit_edges("ssm", a_avg, t_avg, free, upper)
+    np.testing.assert_allclose(rsm.factor[rsm.observed], ssm.factor[ssm.observed], rtol=1e-4)
+
+
+def test_strength_grows_and_factors_approach_cell_means_when_data_are_scarce(big_grid):
+    chosen = {}
+    for n, noise in ((15, 0.3), (300, 0.05)):
+        chosen[n] = []
+        for seed in (5, 6, 7, 8):
+            net, a, t, key, _ = _period(big_grid, n, noise, seed)
+            cells, _ = net.edge_cells(400.0)
+            upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
+            free = net.free_flow_time_s
+            chosen[n].append(choose_strength(a, t, key, free, upper, cells, RsmOptions()))
+    # scarce, noisy periods get (on average) a much stronger pull toward the cells
+    assert np.median(chosen[15]) >= 30.0
+    assert np.median(chosen[15]) > 3 * np.median(chosen[300])
+
+    net, a, t, key, _ = _period(big_grid, 15, 0.3, 5)
+    a_avg, t_avg = average_by_key(a, t, key)
+
+    def spread_within_cells(strength):
+        fit = fill(fit_rsm(a_avg, t_avg, free, upper, cells, strength), cells, upper)
+        single = np.asarray(cells.sum(axis=1)).ravel() == 1
+        cell_of = cells.indices[cells.indptr[:-1]]
+        ok = fit.observed & single
+        x = fit.factor
+        means = np.bincount(cell_of[ok], x[ok]) / np.maximum(np.bincount(cell_of[ok]), 1)
+        return np.mean(np.abs(x[ok] - means[cell_of[ok]]))
+
+    assert spread_within_cells(max(chosen[15])) < 0.2 * spread_within_cells(0.0)
