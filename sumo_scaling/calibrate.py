@@ -128,14 +128,25 @@ class Calibration:
 _WORKER: dict = {}
 
 
-def _init_worker(free_s: np.ndarray, upper: np.ndarray, cells: sp.csr_matrix) -> None:
-    _WORKER.update(free=free_s, upper=upper, cells=cells)
+def _init_worker(
+    free_s: np.ndarray, upper: np.ndarray, cells: sp.csr_matrix, length_m: np.ndarray
+) -> None:
+    _WORKER.update(free=free_s, upper=upper, cells=cells, length=length_m)
 
 
 def _fit_job(job: tuple) -> tuple[tuple, np.ndarray, np.ndarray, float]:
     tag, method, solver, rsm, a, t_s, key = job
     fit = fit_period(
-        method, a, t_s, key, _WORKER["free"], _WORKER["upper"], _WORKER["cells"], solver, rsm
+        method,
+        a,
+        t_s,
+        key,
+        _WORKER["free"],
+        _WORKER["upper"],
+        _WORKER["cells"],
+        solver,
+        rsm,
+        _WORKER["length"],
     )
     return tag, fit.factor, fit.observed, fit.strength
 
@@ -159,7 +170,7 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
             n_workers,
             mp_context=ctx,
             initializer=_init_worker,
-            initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"]),
+            initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"], _WORKER["length"]),
         ) as ex:
             for tag, *res in ex.map(_fit_job, jobs, chunksize=1):
                 out[tag] = res
@@ -229,6 +240,7 @@ def _fit_all(
     free: np.ndarray,
     upper: np.ndarray,
     edge_cells: sp.csr_matrix,
+    length_m: np.ndarray,
     progress: bool,
 ) -> dict:
     """Every (method, period, fold) fit, fold -1 on all trips of the period; largest first."""
@@ -251,7 +263,7 @@ def _fit_all(
                         )
                     )
     jobs.sort(key=lambda job: (-job[4].nnz, job[0]))
-    _WORKER.update(free=free, upper=upper, cells=edge_cells)
+    _WORKER.update(free=free, upper=upper, cells=edge_cells, length=length_m)
     n_workers = min(config.jobs or os.cpu_count() or 1, max(1, len(jobs)))
     return _run_jobs(jobs, n_workers, progress)
 
@@ -316,7 +328,9 @@ def calibrate(
     edge_cells, cells = net.edge_cells(config.cell_m)
     rows_of = [np.flatnonzero(p_of_trip == p) for p in range(len(begin_s))]
     dur = trips.duration_s.to_numpy()
-    results = _fit_all(config, a, dur, od_key, rows_of, folds, free, upper, edge_cells, progress)
+    results = _fit_all(
+        config, a, dur, od_key, rows_of, folds, free, upper, edge_cells, net.length_m, progress
+    )
     timings["fit"] = time.perf_counter() - clock
 
     factors: dict[str, np.ndarray] = {}

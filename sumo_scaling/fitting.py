@@ -132,16 +132,16 @@ def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: n
     return np.asarray(sol.x[:k])
 
 
-def _clarabel_rsm(m, t, lo, hi, b, w_edge, w_cell, strength: float, kappa: float) -> np.ndarray:
-    """min ||m x - t||^2 + λ ||W_e (x - B g)||^2 + λ κ ||W_g (g - μ)||^2 over lo <= x <= hi.
+def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float) -> np.ndarray:
+    """min ||m x - t||^2 + λ ||d x - e h||^2 + λ κ ||w_cell (h - η)||^2 over lo <= x <= hi.
 
-    ``B`` (edges x cells, rows summing to one) averages the factors ``g`` of an edge's cells;
-    ``μ`` is one global factor. Variables of the QP: x, g, μ and the residual vectors r, u, v.
+    ``d x`` are the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them,
+    ``η`` one pace for the network. QP variables: x, h, η and the residual vectors r, u, v.
     """
     import clarabel
 
     n, k = m.shape
-    n_cells = b.shape[1]
+    n_cells = e.shape[1]
     n_var = k + n_cells + 1 + n + k + n_cells
     p = sp.block_diag(
         [
@@ -156,16 +156,15 @@ def _clarabel_rsm(m, t, lo, hi, b, w_edge, w_cell, strength: float, kappa: float
     def zeros(r: int, c: int) -> sp.csc_matrix:
         return sp.csc_matrix((r, c))
 
-    we, wg = sp.diags(w_edge), sp.diags(w_cell)
     tail = n + k + n_cells
     a = sp.vstack(
         [
             sp.hstack([m, zeros(n, n_cells + 1), -sp.identity(n), zeros(n, k + n_cells)]),
-            sp.hstack([we, -(we @ b), zeros(k, 1 + n), -sp.identity(k), zeros(k, n_cells)]),
+            sp.hstack([sp.diags(d), -e, zeros(k, 1 + n), -sp.identity(k), zeros(k, n_cells)]),
             sp.hstack(
                 [
                     zeros(n_cells, k),
-                    wg,
+                    sp.diags(w_cell),
                     -sp.csc_matrix(w_cell[:, None]),
                     zeros(n_cells, n + k),
                     -sp.identity(n_cells),
@@ -194,10 +193,14 @@ def fit_rsm(
     edge_cells: sp.csr_matrix,
     strength: float,
     kappa: float = 0.1,
+    length_m: np.ndarray | None = None,
 ) -> Fit:
-    """RSM with a given λ: edge factors shrunk toward their cells', cells toward a global factor.
+    """RSM with a given λ: edge paces shrunk toward their cells' paces, cells toward one pace.
 
-    λ = 0 is SSM; a large λ tends to one factor per cell and then to one for the network.
+    The penalty is in seconds: λ Σ_e (x_e t_e − length_e h_cell(e))² + λ κ Σ_g w_g² (h_g − η)²,
+    beside SSM's squared trip-time residuals and with its bounds. λ = 0 is SSM; a large λ makes
+    all edges of a cell move at one speed (where the bounds allow), then the whole network.
+    ``length_m`` defaults to ``free_time_s`` (unit speed), which makes h a factor instead of a pace.
     Unobserved edges get NaN (see :func:`fill`).
     """
     used, m = _columns(a, free_time_s)
@@ -206,12 +209,13 @@ def fit_rsm(
     if strength <= 0:
         x = _clarabel_bounded_lsq(m, t, lo, hi)
     else:
+        length = (free_time_s if length_m is None else length_m)[used]
         cells = edge_cells[used]
         cells = cells[:, np.flatnonzero(cells.getnnz(axis=0) > 0)]
-        b = (sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells).tocsc()
-        w_edge = free_time_s[used]
-        w_cell = np.sqrt(b.T @ w_edge**2)
-        x = _clarabel_rsm(m, t, lo, hi, b, w_edge, w_cell, strength, kappa)
+        b = sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells
+        e = (sp.diags(length) @ b).tocsc()
+        w_cell = np.sqrt(b.T @ length**2)
+        x = _clarabel_rsm(m, t, lo, hi, free_time_s[used], e, w_cell, strength, kappa)
     factor = np.full(len(free_time_s), np.nan)
     factor[used] = np.clip(x, lo, hi)
     observed = np.zeros(len(free_time_s), bool)
@@ -227,6 +231,7 @@ def choose_strength(
     upper: np.ndarray,
     edge_cells: sp.csr_matrix,
     options: RsmOptions = RsmOptions(),
+    length_m: np.ndarray | None = None,
 ) -> float:
     """λ of the grid chosen by inner cross-validation on these trips.
 
@@ -247,7 +252,16 @@ def choose_strength(
         a_avg, t_avg = average_by_key(a[train], t_s[train], od_key[train])
         for j, strength in enumerate(grid):
             fit = fill(
-                fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, options.kappa),
+                fit_rsm(
+                    a_avg,
+                    t_avg,
+                    free_time_s,
+                    upper,
+                    edge_cells,
+                    strength,
+                    options.kappa,
+                    length_m,
+                ),
                 edge_cells,
                 upper,
             )
@@ -268,14 +282,17 @@ def fit_period(
     edge_cells: sp.csr_matrix,
     solver: str | None = None,
     rsm: RsmOptions = RsmOptions(),
+    length_m: np.ndarray | None = None,
 ) -> Fit:
     """Fit one period from its trips: average by origin-destination, fit ``method``, fill."""
     if method == "rsm":
         strength = rsm.fixed_strength
         if strength is None:
-            strength = choose_strength(a, t_s, od_key, free_time_s, upper, edge_cells, rsm)
+            strength = choose_strength(
+                a, t_s, od_key, free_time_s, upper, edge_cells, rsm, length_m
+            )
         a_avg, t_avg = average_by_key(a, t_s, od_key)
-        fit = fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, rsm.kappa)
+        fit = fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, rsm.kappa, length_m)
     else:
         a_avg, t_avg = average_by_key(a, t_s, od_key)
         fit = fit_edges(method, a_avg, t_avg, free_time_s, upper, solver)

@@ -42,8 +42,9 @@ def test_rsm_beats_all_held_out_and_recovers_edges_better(big_grid, tmp_path):
     for other in ("mfm", "ssm", "asm"):
         assert held["rsm"]["p50_s"] < held[other]["p50_s"], (other, held)
     free = net.free_flow_time_s
-    err = {m: np.median(np.abs(cal.factors[m][0][obs] - true[obs]) * free[obs])
-           for m in ("ssm", "rsm")}
+    err = {
+        m: np.median(np.abs(cal.factors[m][0][obs] - true[obs]) * free[obs]) for m in ("ssm", "rsm")
+    }
     assert err["rsm"] < err["ssm"], err
     assert cal.summary["methods"]["rsm"]["strength"]["in_sample_per_period"][0] > 0
 
@@ -58,8 +59,9 @@ def _period(grid_file, n, noise, seed, factor=None):
     m = EdgeMatcher(net)
     px, py = net.lonlat_to_xy(trips.pickup_longitude, trips.pickup_latitude)
     dx, dy = net.lonlat_to_xy(trips.dropoff_longitude, trips.dropoff_latitude)
-    routes = Router(net).route(m.candidates(px, py), m.candidates(dx, dy),
-                               trips.trip_distance.to_numpy() * 1609.344)
+    routes = Router(net).route(
+        m.candidates(px, py), m.candidates(dx, dy), trips.trip_distance.to_numpy() * 1609.344
+    )
     assert routes.ok.all()
     a = routes.matrix(net.n_edges)
     t = trips.true_duration_s.to_numpy()
@@ -74,15 +76,15 @@ def test_strength_vanishes_with_plentiful_exact_trips(grid_net):
     cells, _ = net.edge_cells(400.0)
     upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
     free = net.free_flow_time_s
-    strength = choose_strength(a, t, key, free, upper, cells)
+    strength = choose_strength(a, t, key, free, upper, cells, length_m=net.length_m)
     assert strength == 0.0
     a_avg, t_avg = average_by_key(a, t, key)
-    rsm = fit_rsm(a_avg, t_avg, free, upper, cells, strength)
+    rsm = fit_rsm(a_avg, t_avg, free, upper, cells, strength, length_m=net.length_m)
     ssm = fit_edges("ssm", a_avg, t_avg, free, upper)
     np.testing.assert_allclose(rsm.factor[rsm.observed], ssm.factor[ssm.observed], rtol=1e-4)
 
 
-def test_strength_grows_and_factors_approach_cell_means_when_data_are_scarce(big_grid):
+def test_strength_grows_and_speeds_approach_cell_means_when_data_are_scarce(big_grid):
     chosen = {}
     for n, noise in ((15, 0.3), (300, 0.05)):
         chosen[n] = []
@@ -91,7 +93,9 @@ def test_strength_grows_and_factors_approach_cell_means_when_data_are_scarce(big
             cells, _ = net.edge_cells(400.0)
             upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
             free = net.free_flow_time_s
-            chosen[n].append(choose_strength(a, t, key, free, upper, cells, RsmOptions()))
+            chosen[n].append(
+                choose_strength(a, t, key, free, upper, cells, RsmOptions(), net.length_m)
+            )
     # scarce, noisy periods get (on average) a much stronger pull toward the cells
     assert np.median(chosen[15]) >= 30.0
     assert np.median(chosen[15]) > 3 * np.median(chosen[300])
@@ -100,12 +104,15 @@ def test_strength_grows_and_factors_approach_cell_means_when_data_are_scarce(big
     a_avg, t_avg = average_by_key(a, t, key)
 
     def spread_within_cells(strength):
-        fit = fill(fit_rsm(a_avg, t_avg, free, upper, cells, strength), cells, upper)
+        """Mean deviation of the observed edges' paces (s/m) from their cell's mean pace."""
+        fit = fill(
+            fit_rsm(a_avg, t_avg, free, upper, cells, strength, length_m=net.length_m), cells, upper
+        )
         single = np.asarray(cells.sum(axis=1)).ravel() == 1
         cell_of = cells.indices[cells.indptr[:-1]]
         ok = fit.observed & single
-        x = fit.factor
-        means = np.bincount(cell_of[ok], x[ok]) / np.maximum(np.bincount(cell_of[ok]), 1)
-        return np.mean(np.abs(x[ok] - means[cell_of[ok]]))
+        pace = fit.factor * free / net.length_m
+        means = np.bincount(cell_of[ok], pace[ok]) / np.maximum(np.bincount(cell_of[ok]), 1)
+        return np.mean(np.abs(pace[ok] - means[cell_of[ok]]))
 
     assert spread_within_cells(max(chosen[15])) < 0.2 * spread_within_cells(0.0)
