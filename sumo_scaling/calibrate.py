@@ -51,15 +51,17 @@ class CalibrationConfig:
     rsm_strengths: tuple[float, ...] = RsmOptions.strengths
     rsm_kappa: float = RsmOptions.kappa
     rsm_inner_folds: int = RsmOptions.inner_folds
+    rsm_inner_rounds: int = RsmOptions.inner_rounds
     trip_filter: TripFilter = TripFilter()
 
     def rsm_options(self) -> RsmOptions:
         return RsmOptions(
-            tuple(self.rsm_strengths),
-            self.rsm_strength,
-            self.rsm_kappa,
-            self.rsm_inner_folds,
-            self.seed + 1,
+            strengths=tuple(self.rsm_strengths),
+            fixed_strength=self.rsm_strength,
+            kappa=self.rsm_kappa,
+            inner_folds=self.rsm_inner_folds,
+            inner_rounds=self.rsm_inner_rounds,
+            seed=self.seed + 1,
         )
 
     def validated(self) -> CalibrationConfig:
@@ -81,8 +83,11 @@ class CalibrationConfig:
         strengths = list(self.rsm_strengths) + [self.rsm_strength or 0.0]
         if not self.rsm_strengths or any(not (v >= 0) for v in strengths):
             raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
-        if self.rsm_inner_folds < 2 or not self.rsm_kappa > 0:
-            raise InputError("rsm_inner_folds must be at least 2 and rsm_kappa positive")
+        if self.rsm_inner_folds < 2 or self.rsm_inner_rounds < 1 or not self.rsm_kappa > 0:
+            raise InputError(
+                "rsm_inner_folds must be at least 2, rsm_inner_rounds at least 1 "
+                "and rsm_kappa positive"
+            )
         for method, solver in self.solvers.items():
             if method not in SOLVERS or solver not in SOLVERS[method]:
                 raise InputError(f"unknown solver {solver!r} for {method!r}: {SOLVERS}")

@@ -45,13 +45,15 @@ class RsmOptions:
     """Regularised scaling (RSM): the λ grid searched by inner cross-validation, or one fixed λ.
 
     ``kappa`` weighs the cell level (cells toward one global factor) against the edge level
-    (edges toward their cells); ``inner_folds`` splits the training trips for choosing λ.
+    (edges toward their cells); ``inner_folds`` splits the training trips for choosing λ, of which
+    the first ``inner_rounds`` are held out in turn (1: one validation split, the cheapest).
     """
 
-    strengths: tuple[float, ...] = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
+    strengths: tuple[float, ...] = (0.0, 10.0, 100.0, 1000.0)
     fixed_strength: float | None = None
     kappa: float = 0.1
     inner_folds: int = 2
+    inner_rounds: int = 1
     seed: int = 1
 
 
@@ -247,7 +249,9 @@ def choose_strength(
         return float(grid[-1])
     folds = assign_folds(np.zeros(n, np.int64), options.inner_folds, options.seed)
     err = np.empty((len(grid), n))
-    for f in range(options.inner_folds):
+    rounds = max(1, min(options.inner_rounds, options.inner_folds))
+    validated = folds < rounds
+    for f in range(rounds):
         train, test = folds != f, folds == f
         a_avg, t_avg = average_by_key(a[train], t_s[train], od_key[train])
         for j, strength in enumerate(grid):
@@ -267,8 +271,8 @@ def choose_strength(
             )
             err[j, test] = np.abs(a[test] @ (fit.factor * free_time_s) - t_s[test])
     # the strongest λ within about one standard error (relative 1/sqrt(n)) of the best median
-    score = np.median(err, axis=1)
-    within = np.flatnonzero(score <= score.min() * (1.0 + 1.0 / np.sqrt(n)))
+    score = np.median(err[:, validated], axis=1)
+    within = np.flatnonzero(score <= score.min() * (1.0 + 1.0 / np.sqrt(validated.sum())))
     return float(grid[within.max()])
 
 
