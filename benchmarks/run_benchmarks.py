@@ -137,7 +137,7 @@ def bench_fit(net, day_file) -> list[dict]:
         ("ssm", "clarabel", None),
         ("ssm", "cvxpy", None),
         ("ssm", "lsq", None),
-        ("asm", "highs", None),
+        ("asm", "highs-ds", None),
         ("asm", "highs-ipm", None),
         ("asm", "cvxpy", None),
         ("rsm", "clarabel", fixed),

@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=0, help="fit processes (0: one per core)")
     p.add_argument(
         "--solver",
-        help="METHOD=SOLVER,...: ssm=clarabel|cvxpy|lsq, asm=highs|highs-ipm|cvxpy",
+        help="METHOD=SOLVER,...: ssm=clarabel|cvxpy|lsq, asm=highs|highs-ds|highs-ipm|cvxpy",
     )
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-plots", action="store_true")

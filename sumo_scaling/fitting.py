@@ -17,7 +17,7 @@ import scipy.sparse as sp
 METHODS = ("mfm", "ssm", "asm", "rsm")
 SOLVERS = {
     "ssm": ("clarabel", "cvxpy", "lsq"),
-    "asm": ("highs", "highs-ipm", "cvxpy"),
+    "asm": ("highs", "highs-ds", "highs-ipm", "cvxpy"),
     "mfm": ("closed-form",),
     "rsm": ("clarabel",),
 }
@@ -303,8 +303,16 @@ def fit_period(
     return fill(fit, edge_cells, upper)
 
 
+#: Above this many observations HiGHS's interior point beats its dual simplex (benchmark).
+HIGHS_IPM_ABOVE = 2000
+
+
+def _auto_highs(n_obs: int) -> str:
+    return "highs-ipm" if n_obs > HIGHS_IPM_ABOVE else "highs-ds"
+
+
 def _solve_asm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, solver: str):
-    if solver in ("highs", "highs-ipm"):
+    if solver.startswith("highs"):
         from scipy.optimize import linprog
 
         n, k = m.shape
@@ -315,7 +323,11 @@ def _solve_asm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
             [np.concatenate([lo, np.zeros(2 * n)]), np.concatenate([hi, np.full(2 * n, np.inf)])]
         )
         res = linprog(
-            c, A_eq=a_eq, b_eq=t, bounds=bounds, method="highs-ds" if solver == "highs" else solver
+            c,
+            A_eq=a_eq,
+            b_eq=t,
+            bounds=bounds,
+            method=solver if solver != "highs" else _auto_highs(n),
         )
         if res.status != 0:
             raise FitError(f"HiGHS failed: {res.message}")
