@@ -34,8 +34,8 @@ from sumo_scaling.calibrate import CalibrationConfig, calibrate  # noqa: E402
 from sumo_scaling.demand import resample_trips, write_trips_csv  # noqa: E402
 from sumo_scaling.fitting import RsmOptions, average_by_key, fit_period, upper_bounds  # noqa: E402
 from sumo_scaling.matching import Candidates, EdgeMatcher  # noqa: E402
-from sumo_scaling.network import build_network, load_network, sumo_binary  # noqa: E402
-from sumo_scaling.routing import Router  # noqa: E402
+from sumo_scaling.network import build_network, load_network  # noqa: E402
+from sumo_scaling.routing import Router, findroute_distance_routes  # noqa: E402
 from sumo_scaling.trips import read_trips  # noqa: E402
 
 NET_DIR = ROOT / "nets" / "manhattan"
@@ -61,8 +61,6 @@ def bench_match(net, trips) -> dict:
 
 
 def bench_route(net_file, net, trips, n_findroute: int = 500) -> dict:
-    import libsumo
-
     rng = np.random.default_rng(0)
     matcher = EdgeMatcher(net)
     co = matcher.candidates(trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy())
@@ -82,30 +80,10 @@ def bench_route(net_file, net, trips, n_findroute: int = 500) -> dict:
     router.route(*cands, trips.distance_m.to_numpy()[ok])
     dt_cand = time.perf_counter() - t
     sample = rng.choice(len(o), min(n_findroute, len(o)), replace=False)
-    libsumo.start(
-        [
-            sumo_binary("sumo"),
-            "-n",
-            str(net_file),
-            "--weights.minor-penalty",
-            "0",
-            "--weights.turnaround-penalty",
-            "0",
-            "--no-step-log",
-            "--no-warnings",
-        ]
-    )
-    try:
-        for e in libsumo.edge.getIDList():
-            libsumo.edge.adaptTraveltime(e, libsumo.lane.getLength(f"{e}_0"))
-        t = time.perf_counter()
-        lengths = [
-            libsumo.simulation.findRoute(net.edge_id[o[i]], net.edge_id[d[i]]).length
-            for i in sample
-        ]
-        dt_fr = (time.perf_counter() - t) / len(sample)
-    finally:
-        libsumo.close()
+    pairs = [(net.edge_id[o[i]], net.edge_id[d[i]]) for i in sample]
+    timing: dict = {}
+    lengths = [length for _, length in findroute_distance_routes(net_file, pairs, timing)]
+    dt_fr = timing["route_s"] / len(sample)
     ref = np.array(lengths, float)
     mine = routes.distance_m[sample]
     both = np.isfinite(mine) & (ref > 0)

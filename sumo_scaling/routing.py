@@ -8,14 +8,16 @@ origin edge, in blocks of origins. Distances include the junction lanes, as libs
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from .matching import Candidates
-from .network import Network
+from .network import Network, sumo_binary
 
 #: Slack of the bounded search: routes longer than 2 x recorded distance + this are not examined
 #: unless no shorter candidate pair exists.
@@ -235,6 +237,46 @@ class Router:
         frac[first_i] = (lo_ - po[tid]) / lo_
         frac[last_i] = np.where(first_i == last_i, (pd_[tid] - po[tid]) / lo_, pd_[tid] / ld_)
         return ptr, ed, np.clip(frac, 0.0, 1.0)
+
+
+def findroute_distance_routes(
+    net_file: str | Path, pairs: list[tuple[str, str]], timing: dict | None = None
+) -> list[tuple[list[str], float]]:
+    """Shortest-distance routes by libsumo ``simulation.findRoute``, the reference for the Router.
+
+    Every edge, junction lanes included, is given its length as travel time, and SUMO's minor-link
+    and turnaround penalties are off, so findRoute minimises distance. Returns ``(edges, length_m)``
+    per pair (no edges where it finds no route). Starts and closes a libsumo simulation; ``timing``
+    receives ``route_s``, the seconds spent in findRoute alone.
+    """
+    import libsumo
+
+    libsumo.start(
+        [
+            sumo_binary("sumo"),
+            "-n",
+            str(net_file),
+            "--weights.minor-penalty",
+            "0",
+            "--weights.turnaround-penalty",
+            "0",
+            "--no-step-log",
+            "--no-warnings",
+        ]
+    )
+    try:
+        for e in libsumo.edge.getIDList():
+            libsumo.edge.adaptTraveltime(e, libsumo.lane.getLength(f"{e}_0"))
+        out = []
+        clock = time.perf_counter()
+        for a, b in pairs:
+            r = libsumo.simulation.findRoute(a, b)
+            out.append((list(r.edges), float(r.length)))
+        if timing is not None:
+            timing["route_s"] = time.perf_counter() - clock
+        return out
+    finally:
+        libsumo.close()
 
 
 def _choose(ti: np.ndarray, net: np.ndarray, target: np.ndarray):

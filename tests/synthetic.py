@@ -15,6 +15,7 @@ import pandas as pd
 import pyproj
 
 from sumo_scaling.network import Network, load_network, sumo_binary
+from sumo_scaling.routing import findroute_distance_routes
 
 UTM18 = "+proj=utm +zone=18 +ellps=WGS84 +datum=WGS84 +units=m +no_defs"
 ORIGIN_LONLAT = (-73.99, 40.74)
@@ -97,32 +98,7 @@ def geo_grid(
 
 def shortest_routes(net_file: Path, pairs: list[tuple[str, str]]) -> list[tuple[list[str], float]]:
     """(edges, length incl. junctions) of the shortest-distance route of each pair, by libsumo."""
-    import libsumo
-
-    libsumo.start(
-        [
-            sumo_binary("sumo"),
-            "-n",
-            str(net_file),
-            "--weights.minor-penalty",
-            "0",
-            "--weights.turnaround-penalty",
-            "0",
-            "--no-step-log",
-            "--no-warnings",
-        ]
-    )
-    try:
-        for e in libsumo.edge.getIDList():
-            lane = f"{e}_0"
-            libsumo.edge.adaptTraveltime(e, libsumo.lane.getLength(lane))
-        out = []
-        for a, b in pairs:
-            r = libsumo.simulation.findRoute(a, b)
-            out.append((list(r.edges), float(r.length)))
-        return out
-    finally:
-        libsumo.close()
+    return findroute_distance_routes(net_file, pairs)
 
 
 def point_on_edge(
