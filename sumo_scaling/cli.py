@@ -12,26 +12,16 @@ from .errors import InputError
 EXIT_INPUT = 2
 
 
-def _parse_columns(text: str | None) -> dict[str, str]:
+def _parse_pairs(text: str | None, option: str, form: str) -> dict[str, str]:
+    """``KEY=VALUE,KEY=VALUE`` of a command-line option as a dict."""
     if not text:
         return {}
     out = {}
     for item in text.split(","):
-        field, sep, column = item.partition("=")
-        if not sep or not field.strip() or not column.strip():
-            raise InputError(f"--columns expects FIELD=COLUMN[,FIELD=COLUMN...], got {item!r}")
-        out[field.strip()] = column.strip()
-    return out
-
-
-def _parse_solvers(text: str | None) -> dict[str, str]:
-    out = {}
-    for item in (text or "").split(","):
-        if item.strip():
-            method, sep, solver = item.partition("=")
-            if not sep:
-                raise InputError(f"--solver expects METHOD=SOLVER[,...], got {item!r}")
-            out[method.strip()] = solver.strip()
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise InputError(f"{option} expects {form}[,...], got {item!r}")
+        out[key.strip()] = value.strip()
     return out
 
 
@@ -87,7 +77,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         pool=args.pool,
         seed=args.seed,
         jobs=args.jobs,
-        solvers=_parse_solvers(args.solver),
+        solvers=_parse_pairs(args.solver, "--solver", "METHOD=SOLVER"),
         rsm_strength=args.rsm_strength,
         trip_filter=TripFilter(timezone=args.timezone),
     )
@@ -96,7 +86,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         args.trips,
         config,
         boundary=args.boundary,
-        columns=_parse_columns(args.columns),
+        columns=_parse_pairs(args.columns, "--columns", "FIELD=COLUMN"),
         progress=not args.quiet,
     )
     write_outputs(cal, args.out, plots=not args.no_plots)

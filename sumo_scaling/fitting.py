@@ -44,9 +44,10 @@ class Fit:
 class RsmOptions:
     """Regularised scaling (RSM): the λ grid searched by inner cross-validation, or one fixed λ.
 
-    ``kappa`` weighs the cell level (cells toward one global factor) against the edge level
-    (edges toward their cells); ``inner_folds`` splits the training trips for choosing λ, of which
-    the first ``inner_rounds`` are held out in turn (1: one validation split, the cheapest).
+    ``kappa`` weighs the cell level (cell paces toward one network pace) against the edge level
+    (edge times toward their cell's pace); ``inner_folds`` splits the training trips for choosing
+    λ, of which the first ``inner_rounds`` are held out in turn (1: one validation split, the
+    cheapest).
     """
 
     strengths: tuple[float, ...] = (0.0, 10.0, 100.0, 1000.0)
@@ -110,11 +111,8 @@ def _solve_ssm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
 
 def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     """min ||r||^2 with r = m x - t, lo <= x <= hi, as a Clarabel QP in (x, r)."""
-    import clarabel
-
     n, k = m.shape
     p = sp.block_diag([sp.csc_matrix((k, k)), 2.0 * sp.identity(n)], format="csc")
-    q = np.zeros(k + n)
     eye_k = sp.identity(k, format="csc")
     a = sp.vstack(
         [
@@ -124,14 +122,20 @@ def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: n
         ],
         format="csc",
     )
-    b = np.concatenate([t, -lo, hi])
+    return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "ssm")[:k]
+
+
+def _clarabel(p, a, b, n_equal: int, n_nonneg: int, what: str) -> np.ndarray:
+    """Solve min ½ zᵀpz s.t. a z + s = b, s in (zero cone of n_equal) x (n_nonneg orthant)."""
+    import clarabel
+
     settings = clarabel.DefaultSettings()
     settings.verbose = False
-    cones = [clarabel.ZeroConeT(n), clarabel.NonnegativeConeT(2 * k)]
-    sol = clarabel.DefaultSolver(p, q, a, b, cones, settings).solve()
+    cones = [clarabel.ZeroConeT(n_equal), clarabel.NonnegativeConeT(n_nonneg)]
+    sol = clarabel.DefaultSolver(p, np.zeros(p.shape[0]), a, b, cones, settings).solve()
     if str(sol.status) not in ("Solved", "AlmostSolved"):
-        raise FitError(f"Clarabel: {sol.status}")
-    return np.asarray(sol.x[:k])
+        raise FitError(f"Clarabel ({what}): {sol.status}")
+    return np.asarray(sol.x)
 
 
 def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float) -> np.ndarray:
@@ -140,11 +144,8 @@ def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float) -> 
     ``d x`` are the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them,
     ``η`` one pace for the network. QP variables: x, h, η and the residual vectors r, u, v.
     """
-    import clarabel
-
     n, k = m.shape
     n_cells = e.shape[1]
-    n_var = k + n_cells + 1 + n + k + n_cells
     p = sp.block_diag(
         [
             sp.csc_matrix((k + n_cells + 1, k + n_cells + 1)),
@@ -178,13 +179,7 @@ def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float) -> 
         format="csc",
     )
     rhs = np.concatenate([t, np.zeros(k + n_cells), -lo, hi])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    cones = [clarabel.ZeroConeT(n + k + n_cells), clarabel.NonnegativeConeT(2 * k)]
-    sol = clarabel.DefaultSolver(p, np.zeros(n_var), a, rhs, cones, settings).solve()
-    if str(sol.status) not in ("Solved", "AlmostSolved"):
-        raise FitError(f"Clarabel (rsm): {sol.status}")
-    return np.asarray(sol.x[:k])
+    return _clarabel(p, a, rhs, n + k + n_cells, 2 * k, "rsm")[:k]
 
 
 def fit_rsm(
@@ -218,11 +213,16 @@ def fit_rsm(
         e = (sp.diags(length) @ b).tocsc()
         w_cell = np.sqrt(b.T @ length**2)
         x = _clarabel_rsm(m, t, lo, hi, free_time_s[used], e, w_cell, strength, kappa)
-    factor = np.full(len(free_time_s), np.nan)
-    factor[used] = np.clip(x, lo, hi)
-    observed = np.zeros(len(free_time_s), bool)
+    return _observed_fit(len(free_time_s), used, np.clip(x, lo, hi), float(strength))
+
+
+def _observed_fit(n_edges: int, used: np.ndarray, x: np.ndarray, strength: float = np.nan) -> Fit:
+    """A Fit with factors ``x`` on the ``used`` edges and NaN elsewhere."""
+    factor = np.full(n_edges, np.nan)
+    factor[used] = x
+    observed = np.zeros(n_edges, bool)
     observed[used] = True
-    return Fit(factor, observed, float(strength))
+    return Fit(factor, observed, strength)
 
 
 def choose_strength(
@@ -239,7 +239,7 @@ def choose_strength(
 
     The score is the median absolute error on the inner folds; the strongest λ whose score is within
     a relative ``1/sqrt(n)`` of the best wins (a one-standard-error rule), so that scarce, noisy
-    data lean toward the cell factors. With too few trips to split, the strongest λ.
+    data lean toward the cells' paces. With too few trips to split, the strongest λ.
     """
     from .evaluation import assign_folds
 
@@ -289,16 +289,15 @@ def fit_period(
     length_m: np.ndarray | None = None,
 ) -> Fit:
     """Fit one period from its trips: average by origin-destination, fit ``method``, fill."""
+    a_avg, t_avg = average_by_key(a, t_s, od_key)
     if method == "rsm":
         strength = rsm.fixed_strength
         if strength is None:
             strength = choose_strength(
                 a, t_s, od_key, free_time_s, upper, edge_cells, rsm, length_m
             )
-        a_avg, t_avg = average_by_key(a, t_s, od_key)
         fit = fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, rsm.kappa, length_m)
     else:
-        a_avg, t_avg = average_by_key(a, t_s, od_key)
         fit = fit_edges(method, a_avg, t_avg, free_time_s, upper, solver)
     return fill(fit, edge_cells, upper)
 
@@ -369,11 +368,7 @@ def fit_edges(
     used, m = _columns(a, free_time_s)
     lo, hi = np.ones(len(used)), upper[used]
     x = (_solve_ssm if method == "ssm" else _solve_asm)(m, np.asarray(t_s, float), lo, hi, solver)
-    factor = np.full(len(free_time_s), np.nan)
-    factor[used] = np.clip(x, lo, hi)
-    observed = np.zeros(len(free_time_s), bool)
-    observed[used] = True
-    return Fit(factor, observed)
+    return _observed_fit(len(free_time_s), used, np.clip(x, lo, hi))
 
 
 def fill(fit: Fit, edge_cells: sp.csr_matrix, upper: np.ndarray) -> Fit:

@@ -39,33 +39,13 @@ class EdgeMatcher:
 
     def __init__(self, network: Network, piece_m: float = 20.0):
         self.network = network
-        n_pts = np.diff(network.shape_start)
-        seg_edge, a, b = network.segments()
-        seg_len = np.hypot(*(b - a).T)
-        # offset of each segment start along its edge shape
-        cum = np.cumsum(seg_len)
-        first_seg = np.concatenate([[0], np.cumsum(n_pts - 1)[:-1]])
-        edge_cum0 = np.where(n_pts > 1, cum[first_seg] - seg_len[first_seg], 0.0)
-        seg_off = cum - seg_len - np.repeat(edge_cum0, n_pts - 1)
-        shape_len = np.bincount(seg_edge, seg_len, network.n_edges)
-        scale = np.divide(
+        edge, p0, p1, off0 = network.shape_pieces(piece_m)
+        shape_len = network.shape_length_m
+        self._scale = np.divide(
             network.length_m, shape_len, out=np.ones(network.n_edges), where=shape_len > 0
         )
-        # cut segments into pieces
-        pieces = np.maximum(1, np.ceil(seg_len / piece_m)).astype(np.int64)
-        seg_of = np.repeat(np.arange(len(a)), pieces)
-        k = np.arange(len(seg_of)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-        f0 = k / pieces[seg_of]
-        f1 = (k + 1) / pieces[seg_of]
-        d = b - a
-        self._p0 = a[seg_of] + d[seg_of] * f0[:, None]
-        self._p1 = a[seg_of] + d[seg_of] * f1[:, None]
-        self._off0 = seg_off[seg_of] + seg_len[seg_of] * f0
-        self._edge = seg_edge[seg_of]
-        keep = network.passenger[self._edge]
-        self._p0, self._p1 = self._p0[keep], self._p1[keep]
-        self._off0, self._edge = self._off0[keep], self._edge[keep]
-        self._scale = scale
+        keep = network.passenger[edge]
+        self._p0, self._p1, self._off0, self._edge = p0[keep], p1[keep], off0[keep], edge[keep]
         self._half_piece = float(np.max(np.hypot(*(self._p1 - self._p0).T), initial=0)) / 2
         self._tree = cKDTree((self._p0 + self._p1) / 2)
 

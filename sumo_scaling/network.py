@@ -189,29 +189,53 @@ class Network:
         )
         return np.asarray(lon), np.asarray(lat)
 
-    def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Straight pieces of all edge shapes: ``(edge_index, start_xy, end_xy)``."""
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Straight segments of all edge shapes: edge index, start, end, length."""
         seg_edge = np.repeat(np.arange(self.n_edges), np.diff(self.shape_start) - 1)
         is_start = np.ones(len(self.shape_xy), bool)
         is_start[self.shape_start[1:] - 1] = False
-        return seg_edge, self.shape_xy[is_start], self.shape_xy[np.roll(is_start, 1)]
+        a, b = self.shape_xy[is_start], self.shape_xy[np.roll(is_start, 1)]
+        return seg_edge, a, b, np.hypot(*(b - a).T)
+
+    @cached_property
+    def shape_length_m(self) -> np.ndarray:
+        """Length of every edge's shape polyline (SUMO's ``length_m`` may differ from it)."""
+        seg_edge, _, _, seg_len = self._segments()
+        return np.bincount(seg_edge, seg_len, self.n_edges)
+
+    def shape_pieces(self, max_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Edge shapes cut into straight pieces of at most ``max_m``, in shape order.
+
+        Returns ``(edge_index, start_xy, end_xy, offset_m)``; ``offset_m`` is the distance along the
+        edge's shape polyline from its first point to the piece's start.
+        """
+        n_pts = np.diff(self.shape_start)
+        seg_edge, a, b, seg_len = self._segments()
+        cum = np.cumsum(seg_len)
+        first_seg = np.concatenate([[0], np.cumsum(n_pts - 1)[:-1]])
+        edge_cum0 = np.where(n_pts > 1, cum[first_seg] - seg_len[first_seg], 0.0)
+        seg_off = cum - seg_len - np.repeat(edge_cum0, n_pts - 1)
+        pieces = np.maximum(1, np.ceil(seg_len / max_m)).astype(np.int64)
+        seg_of = np.repeat(np.arange(len(a)), pieces)
+        k = np.arange(len(seg_of)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+        f0 = k / pieces[seg_of]
+        f1 = (k + 1) / pieces[seg_of]
+        d = b - a
+        return (
+            seg_edge[seg_of],
+            a[seg_of] + d[seg_of] * f0[:, None],
+            a[seg_of] + d[seg_of] * f1[:, None],
+            seg_off[seg_of] + seg_len[seg_of] * f0,
+        )
 
     def densified(self, step_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Points along every edge shape at most ``step_m`` apart, vertices included.
 
         Returns ``(edge_index, xy)``.
         """
-        seg_edge, a, b = self.segments()
-        seg_len = np.hypot(*(b - a).T)
-        pieces = np.maximum(1, np.ceil(seg_len / step_m)).astype(np.int64)
-        seg_of_point = np.repeat(np.arange(len(a)), pieces)
-        frac = np.arange(len(seg_of_point)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-        frac = frac / pieces[seg_of_point]
-        pts = a[seg_of_point] + (b - a)[seg_of_point] * frac[:, None]
+        edge_idx, starts, _, _ = self.shape_pieces(step_m)
         ends = self.shape_xy[self.shape_start[1:] - 1]
-        edge_idx = np.concatenate([seg_edge[seg_of_point], np.arange(self.n_edges)])
-        pts = np.concatenate([pts, ends])
-        return edge_idx, pts
+        return (np.concatenate([edge_idx, np.arange(self.n_edges)]), np.concatenate([starts, ends]))
 
     def edge_cells(self, cell_m: float) -> tuple[sp.csr_matrix, np.ndarray]:
         """Grid cells of side ``cell_m`` (network metres) each edge's shape passes through.

@@ -203,10 +203,9 @@ class Router:
             cur = np.where(single, -1, cur)
             step = np.zeros(len(trips), np.int64)
             # the last edge of a loop is o itself, the first edge is o in all cases
-            tail = loop
-            trip_parts.append(trips[tail])
-            edge_parts.append(o[trips[tail]])
-            step_parts.append(np.full(tail.sum(), 1 << 40))
+            trip_parts.append(trips[loop])
+            edge_parts.append(o[trips[loop]])
+            step_parts.append(np.full(loop.sum(), 1 << 40))
             active = cur >= 0
             active &= ~((cur == o[trips]) & ~loop)
             while active.any():

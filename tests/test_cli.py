@@ -207,3 +207,20 @@ def test_march_typical_weekday_scenario(root, tmp_path):
     text = (tmp_path / "march" / "weights_asm.xml").read_text()
     assert text.count("<interval ") == 48
     assert 'begin="84600.00" end="86400.00"' in text
+
+
+def test_malformed_key_value_options(midtown_net, midtown_trips, tmp_path):
+    for option, value in (("--columns", "pickup_time"), ("--solver", "ssm=")):
+        proc = cli(
+            "calibrate",
+            "--net",
+            midtown_net,
+            "--trips",
+            midtown_trips,
+            option,
+            value,
+            "--out",
+            tmp_path / "o",
+            "-q",
+        )
+        _assert_clean_error(proc, option, "expects")
