@@ -224,3 +224,27 @@ def test_malformed_key_value_options(midtown_net, midtown_trips, tmp_path):
             "-q",
         )
         _assert_clean_error(proc, option, "expects")
+
+
+def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
+    proc = cli(
+        "calibrate",
+        "--net",
+        midtown_net,
+        "--trips",
+        midtown_trips,
+        "--methods",
+        "rsm",
+        "--rsm-strength",
+        "-1",
+        "--out",
+        tmp_path / "o",
+        "-q",
+    )
+    _assert_clean_error(proc, "RSM strengths must be non-negative")
+    bad = tmp_path / "bad_rsm.toml"
+    bad.write_text(
+        '[network]\nnet = "x.net.xml"\n[trips]\nfiles = ["t.csv"]\n'
+        "[calibration]\nrsm_inner_folds = 1\n"
+    )
+    _assert_clean_error(cli("run", bad), "rsm_inner_folds must be at least 2")
