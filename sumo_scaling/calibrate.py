@@ -186,7 +186,7 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
     return out
 
 
-def _place_trips(
+def place_trips(
     net: Network,
     trips: pd.DataFrame,
     config: CalibrationConfig,
@@ -315,7 +315,7 @@ def calibrate(
     trips["period_begin_s"] = begin
     trips = trips[period >= 0].reset_index(drop=True)
     if not trips.empty:
-        trips, a, od_key, distance_offset = _place_trips(
+        trips, a, od_key, distance_offset = place_trips(
             net, trips, config, dropped, timings, progress
         )
     if trips.empty:

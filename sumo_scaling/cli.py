@@ -1,8 +1,9 @@
-"""Command line: ``sumo-scaling net | calibrate | run``; a thin layer over the library."""
+"""Command line: ``sumo-scaling net | calibrate | simulate | run``, thin over the library."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -98,8 +99,86 @@ def _cmd_run(args: argparse.Namespace) -> None:
 
     sc = load_scenario(args.scenario)
     out = Path(args.out) if args.out else sc.out_dir
-    cal, _ = run_scenario(sc, out, progress=not args.quiet, plots=not args.no_plots)
+    cal, written = run_scenario(
+        sc, out, progress=not args.quiet, plots=not args.no_plots, simulate=not args.no_simulate
+    )
     _print_summary(cal.summary, out)
+    if "sweep" in written:
+        import pandas as pd
+
+        table = pd.read_csv(written["sweep"])
+        cols = ["network", "fleet", "served_share", "profit_usd", "wait_median_s"]
+        print(table[cols].to_string(index=False))
+        print(f"fleet sweep written to {written['sweep'].parent}")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> None:
+    from dataclasses import replace
+
+    from .controller import OperatorParams
+    from .network import load_network
+    from .requests import build_requests
+    from .simulation import SimulationConfig, TravelTimes, parse_clock, simulate
+    from .sweep import corrected_config
+
+    net = load_network(_network_arg(args.net))
+    config = SimulationConfig(
+        fleet=args.fleet,
+        begin_s=parse_clock(args.begin, "--begin"),
+        end_s=parse_clock(args.end, "--end"),
+        seed=args.seed,
+        meso=not args.micro,
+        operator=OperatorParams(),
+        cell_m=args.cell_m,
+    ).validated()
+    tt = (
+        TravelTimes.from_weight_file(args.weights, net)
+        if args.weights
+        else TravelTimes.free_flow(net)
+    )
+    requests, routes, dropped = build_requests(
+        net,
+        args.trips,
+        config.begin_s,
+        config.end_s,
+        pool=args.pool,
+        demand_scale=args.demand_scale,
+        seed=args.seed,
+        boundary=args.boundary,
+        progress=not args.quiet,
+    )
+    out = Path(args.out)
+    if args.speed_correction == "auto":
+        config, report = corrected_config(net, requests, tt, config)
+        from .errors import write_text_atomic
+
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "replay.json", json.dumps(report, indent=2) + "\n")
+        first, last = report["rounds"][0], report["rounds"][-1]
+        print(
+            "replay check (median abs. error simulated vs calibrated): "
+            f"{first['simulated_vs_calibrated']['median_s']:.1f} s uncorrected, "
+            f"{last['simulated_vs_calibrated']['median_s']:.1f} s with speed correction "
+            f"{config.speed_correction}"
+        )
+    else:
+        try:
+            config = replace(config, speed_correction=float(args.speed_correction)).validated()
+        except ValueError:
+            raise InputError(
+                f"--speed-correction must be a number or 'auto', got {args.speed_correction!r}"
+            ) from None
+    res = simulate(net, requests, routes, config, tt, out, progress=not args.quiet)
+    k = res.kpis
+    print(
+        f"{k['requests']} requests, {k['served']} served ({k['served_share']:.1%}), "
+        f"{k['rejected']} rejected, {k['late_cancelled']} not picked up in time; profit "
+        f"{k['profit_usd']:.2f} $; median wait {k['waiting_s']['median']} s; "
+        f"{res.wall_s:.0f} s wall ({k['simulated_s'] / max(res.wall_s, 1e-9):.0f}x real time)"
+    )
+    if not k["complete"]:
+        print(f"run incomplete: {k['failure']}", file=sys.stderr)
+    print(f"results written to {out}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,9 +228,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_calibrate)
 
+    p = sub.add_parser("simulate", help="AMoD taxi fleet in libsumo on a (calibrated) network")
+    p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
+    p.add_argument("--weights", help="weight file of a calibration (default: free flow)")
+    p.add_argument("--trips", required=True, nargs="+", help="trip files the requests come from")
+    p.add_argument("--fleet", required=True, type=int, help="number of taxis")
+    p.add_argument("--begin", default="00:00", help="HH:MM of the simulated day")
+    p.add_argument("--end", default="24:00", help="HH:MM of the simulated day")
+    p.add_argument("--seed", type=int, default=0)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--meso", action="store_true", help="mesoscopic SUMO (the default)")
+    mode.add_argument("--micro", action="store_true", help="microscopic SUMO")
+    p.add_argument(
+        "--demand-scale", type=float, default=1.0, help="resample K times as many requests"
+    )
+    p.add_argument(
+        "--pool",
+        choices=("none", "weekdays", "all"),
+        default="none",
+        help="fold days onto one by time of day, as in calibration",
+    )
+    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
+    p.add_argument("--cell-m", type=float, default=1000.0, help="rebalancing region size")
+    p.add_argument(
+        "--speed-correction",
+        default="auto",
+        help="factor on edge speeds, or 'auto': from a replay check of the busiest 30 min",
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_simulate)
+
     p = sub.add_parser("run", help="network, calibration and report from a scenario TOML")
     p.add_argument("scenario")
     p.add_argument("--out", help="output directory (default: the scenario's)")
+    p.add_argument("--no-simulate", action="store_true", help="skip the [simulate] sweep")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_run)

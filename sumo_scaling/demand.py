@@ -1,4 +1,8 @@
-"""Resample recorded trips into a denser synthetic demand: time of day and OD kept, jittered."""
+"""Resample recorded trips into a denser synthetic demand: time of day and OD kept, jittered.
+
+:func:`resample_trips` works on raw records (TLC layout) and writes files the calibration reads;
+:func:`scale_demand` works on cleaned trips in network metres, for the fleet simulation.
+"""
 
 from __future__ import annotations
 
@@ -83,3 +87,34 @@ def write_trips_csv(path: str | Path, trips: pd.DataFrame) -> Path:
             trips.to_csv(tmp, index=False)
 
     return write_atomic(path, write)
+
+
+def scale_demand(
+    trips: pd.DataFrame,
+    scale: float,
+    begin_s: float,
+    end_s: float,
+    jitter_m: float = 30.0,
+    time_jitter_s: float = 60.0,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """``scale`` times as many trips as given, drawn from them with time of day and OD kept.
+
+    ``trips`` are cleaned trips (``request_time_s``, ``pickup_x``/``_y``, ``dropoff_x``/``_y`` in
+    network metres). Scale 1 returns them unchanged; below 1 draws without replacement, above 1
+    with replacement. Drawn copies move by a normal offset of ``jitter_m`` at both ends and by
+    up to ``time_jitter_s`` in time, kept inside ``[begin_s, end_s)``.
+    """
+    if not scale > 0:
+        raise InputError(f"demand scale must be positive, got {scale}")
+    if scale == 1.0 or trips.empty:
+        return trips
+    rng = np.random.default_rng(seed)
+    n = max(1, int(round(scale * len(trips))))
+    idx = np.sort(rng.choice(len(trips), size=n, replace=scale > 1.0))
+    out = trips.iloc[idx].reset_index(drop=True).copy()
+    for col in ("pickup_x", "pickup_y", "dropoff_x", "dropoff_y"):
+        out[col] = out[col].to_numpy() + rng.normal(0.0, jitter_m, n)
+    t = out.request_time_s.to_numpy() + rng.uniform(-time_jitter_s, time_jitter_s, n)
+    out["request_time_s"] = np.clip(np.round(t), begin_s, np.nextafter(end_s, begin_s))
+    return out.sort_values("request_time_s", kind="stable").reset_index(drop=True)

@@ -135,3 +135,23 @@ def plot_all(cal: Calibration, out: Path) -> dict[str, Path]:
     )
     written["plot_map"] = plot_period_map(cal, method, busiest, out / f"map_{method}.png")
     return written
+
+
+def plot_fleet_sweep(table, path: Path) -> Path:
+    """Served share, profit and waiting time against fleet size, one line per network (Fig. 5)."""
+    fig, axes = _figure(1, 3, figsize=(13, 3.8))
+    panels = (
+        ("served_share", "served requests [-]"),
+        ("profit_usd", "profit [$]"),
+        ("wait_median_s", "median waiting time [s]"),
+    )
+    for ax, (col, label) in zip(axes, panels):
+        for name, rows in table.groupby("network", sort=False):
+            rows = rows.sort_values("fleet")
+            ax.plot(rows.fleet, rows[col], marker="o", label=name)
+        ax.set_xlabel("fleet size [vehicles]")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(title="network")
+    fig.tight_layout()
+    return _save(fig, path)

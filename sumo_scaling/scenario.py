@@ -21,8 +21,10 @@ from pathlib import Path
 from typing import Any
 
 from .calibrate import Calibration, CalibrationConfig, calibrate, write_outputs
+from .controller import OperatorParams
 from .errors import InputError, require_file
-from .network import build_network
+from .network import build_network, load_network
+from .simulation import SimulationConfig, TravelTimes, parse_clock
 from .trips import TripFilter
 
 if sys.version_info >= (3, 11):
@@ -36,8 +38,70 @@ _SECTIONS = {
     "calibration": {f.name for f in fields(CalibrationConfig)} - {"trip_filter"},
     "filter": {f.name for f in fields(TripFilter)} - {"timezone"},
     "output": {"dir"},
-    "simulate": None,  # read by the fleet simulation
+    "simulate": {
+        "fleets",
+        "networks",
+        "begin",
+        "end",
+        "demand_scale",
+        "seed",
+        "meso",
+        "speed_correction",
+        "cell_m",
+        "pickup_duration_s",
+        "dropoff_duration_s",
+        "max_open_per_vehicle",
+    }
+    | {f.name for f in fields(OperatorParams)},
 }
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """The ``[simulate]`` section: fleet sizes x networks on one simulated day."""
+
+    fleets: tuple[int, ...]
+    networks: tuple[str, ...]
+    config: SimulationConfig
+    demand_scale: float = 1.0
+    correct_speeds: bool = True
+
+
+def _sweep_spec(path: Path, sec: dict, config: CalibrationConfig) -> SweepSpec:
+    sec = dict(sec)
+    demand = sec.pop("demand_scale", 1.0)
+    if isinstance(demand, bool) or not (isinstance(demand, (int, float)) and demand > 0):
+        raise InputError(f"{path}: [simulate] demand_scale must be positive, got {demand}")
+    fleets = sec.pop("fleets", [100])
+    fleets = [fleets] if isinstance(fleets, int) else list(fleets)
+    networks = sec.pop("networks", ["free", *config.methods])
+    networks = networks.split(",") if isinstance(networks, str) else list(networks)
+    bad = [n for n in networks if n != "free" and n not in config.methods]
+    if bad:
+        raise InputError(
+            f"{path}: [simulate] networks {bad} are not calibrated; use 'free' or one of "
+            f"{list(config.methods)}"
+        )
+    if not fleets or any(not isinstance(f, int) or f < 1 for f in fleets):
+        raise InputError(f"{path}: [simulate] fleets must be positive whole numbers, got {fleets}")
+    correction = sec.pop("speed_correction", "auto")
+    correct = correction == "auto"
+    op = {k: sec.pop(k) for k in list(sec) if k in {f.name for f in fields(OperatorParams)}}
+    try:
+        sim = SimulationConfig(
+            fleet=fleets[0],
+            begin_s=parse_clock(sec.pop("begin", "00:00"), f"{path}: [simulate] begin"),
+            end_s=parse_clock(sec.pop("end", "24:00"), f"{path}: [simulate] end"),
+            seed=int(sec.pop("seed", 0)),
+            meso=bool(sec.pop("meso", True)),
+            operator=OperatorParams(**op),
+            cell_m=float(sec.pop("cell_m", config.cell_m)),
+            speed_correction=1.0 if correct else float(correction),
+            **sec,
+        ).validated()
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{path}: [simulate] {exc}") from None
+    return SweepSpec(tuple(fleets), tuple(networks), sim, float(demand), correct)
 
 
 @dataclass
@@ -55,6 +119,7 @@ class Scenario:
     config: CalibrationConfig
     out_dir: Path
     raw: dict[str, Any] = field(default_factory=dict)
+    sweep: SweepSpec | None = None
 
     def network_file(self) -> Path:
         """The scenario's network, built from OSM (cached) when it names an OSM file."""
@@ -110,6 +175,7 @@ def load_scenario(path: str | Path) -> Scenario:
         config = CalibrationConfig(**cal, trip_filter=TripFilter(**flt)).validated()
     except TypeError as exc:
         raise InputError(f"{path}: {exc}") from None
+    sweep = _sweep_spec(path, doc["simulate"], config) if "simulate" in doc else None
     name = str(doc.get("name", path.stem))
     out_dir = rel(doc.get("output", {}).get("dir")) or (Path.cwd() / "results" / name)
     return Scenario(
@@ -124,6 +190,7 @@ def load_scenario(path: str | Path) -> Scenario:
         config=config,
         out_dir=out_dir,
         raw=doc,
+        sweep=sweep,
     )
 
 
@@ -132,12 +199,57 @@ def run_scenario(
     out_dir: str | Path | None = None,
     progress: bool = False,
     plots: bool = True,
+    simulate: bool = True,
 ) -> tuple[Calibration, dict]:
-    """Build the network, calibrate and write all outputs of a scenario."""
+    """Build the network, calibrate and write all outputs of a scenario, then run its
+    ``[simulate]`` sweep if it has one (and ``simulate`` is true)."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     net = sc.network_file()
     cal = calibrate(
         net, sc.trip_files, sc.config, boundary=sc.boundary, columns=sc.columns, progress=progress
     )
-    written = write_outputs(cal, out_dir or sc.out_dir, plots=plots)
+    out = Path(out_dir or sc.out_dir)
+    written = write_outputs(cal, out, plots=plots)
+    if sc.sweep is not None and simulate:
+        written["sweep"] = run_scenario_sweep(sc, cal.network, out, progress)
     return cal, written
+
+
+def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False) -> Path:
+    """The ``[simulate]`` sweep on the weight files a calibration wrote into ``out``."""
+    from .requests import build_requests
+    from .sweep import run_sweep
+
+    spec = sc.sweep
+    net = network if network is not None else load_network(sc.network_file())
+    requests, routes, _ = build_requests(
+        net,
+        sc.trip_files,
+        spec.config.begin_s,
+        spec.config.end_s,
+        pool=sc.config.pool,
+        demand_scale=spec.demand_scale,
+        seed=spec.config.seed,
+        boundary=sc.boundary,
+        columns=sc.columns,
+        trip_filter=sc.config.trip_filter,
+        progress=progress,
+    )
+    networks = [
+        TravelTimes.free_flow(net)
+        if name == "free"
+        else TravelTimes.from_weight_file(out / f"weights_{name}.xml", net, name)
+        for name in spec.networks
+    ]
+    run_sweep(
+        net,
+        requests,
+        routes,
+        spec.config,
+        spec.fleets,
+        networks,
+        out / "simulation",
+        correct_speeds=spec.correct_speeds,
+        progress=progress,
+    )
+    return out / "simulation" / "sweep.csv"

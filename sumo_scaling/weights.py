@@ -77,3 +77,21 @@ def read_weight_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dic
     if not begins:
         raise InputError(f"{path} holds no <interval>")
     return np.array(begins), np.array(ends), times
+
+
+def traveltime_matrix(path: str | Path, network) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A weight file's intervals on a network: begins, ends and (intervals x edges) seconds.
+
+    Edges the file does not list keep their free-flow time.
+    """
+    begins, ends, times = read_weight_file(path)
+    tt = np.tile(network.free_flow_time_s, (len(begins), 1))
+    index = {e: i for i, e in enumerate(network.edge_id)}
+    for row, interval in zip(tt, times):
+        known = [(index[e], v) for e, v in interval.items() if e in index]
+        if known:
+            idx, val = np.array(known).T
+            row[idx.astype(np.int64)] = val
+    if not np.all(np.isfinite(tt)) or np.any(tt <= 0):
+        raise InputError(f"{path}: travel times must be positive numbers")
+    return begins, ends, tt

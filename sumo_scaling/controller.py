@@ -1,0 +1,270 @@
+"""The fleet operator: batch assignment of requests to taxis and rebalancing of idle taxis.
+
+The controller plans on its own graph (the network's edges as nodes, connections as arcs) with
+the current period's edge travel times. For each request of a batch one reverse shortest-path
+search, bounded by the time left until its pickup deadline, finds every vehicle that can reach
+the origin in time; the batch's assignment maximises the operator's profit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+from .network import Network
+
+
+@dataclass(frozen=True)
+class OperatorParams:
+    """The paper's operator (money in $, distances in km)."""
+
+    batch_s: float = 30.0
+    max_wait_s: float = 360.0
+    rebalance_s: float = 1800.0
+    fare_per_request: float = 0.5
+    fare_per_km: float = 0.5
+    cost_per_km: float = 0.25
+    cost_per_vehicle_day: float = 25.0
+
+    def pair_profit(self, od_m: np.ndarray, pickup_m: np.ndarray) -> np.ndarray:
+        """ζ + f_D·d_od − c_D·(d_pickup + d_od) of serving a request."""
+        od_km, pickup_km = od_m / 1000.0, pickup_m / 1000.0
+        return (
+            self.fare_per_request
+            + self.fare_per_km * od_km
+            - self.cost_per_km * (pickup_km + od_km)
+        )
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """Pairs chosen in a batch: request row, vehicle row, estimated pickup time and distance."""
+
+    request: np.ndarray
+    vehicle: np.ndarray
+    pickup_s: np.ndarray
+    pickup_m: np.ndarray
+    profit: np.ndarray
+    n_candidates: int
+
+
+class FleetController:
+    """Candidate search, assignment and rebalancing on a :class:`Network`.
+
+    Parameters
+    ----------
+    network
+        The road network; only its largest strongly connected part is served
+        (:attr:`served_edge`), so that every planned trip has a route.
+    params
+        Operator parameters.
+    cell_m
+        Side of the rebalancing regions (the calibration's grid cells).
+    """
+
+    def __init__(self, network: Network, params: OperatorParams = OperatorParams(), cell_m=1000.0):
+        self.network = network
+        self.params = params
+        n = network.n_edges
+        self._arc_from, self._arc_to = network.arc_from, network.arc_to
+        self._arc_len = network.arc_via_length_m + network.length_m[self._arc_to]
+        order = np.lexsort((self._arc_to, self._arc_from))
+        self._arc_key = (self._arc_from * n + self._arc_to)[order]
+        self._arc_via = network.arc_via_length_m[order]
+        graph = sp.csr_matrix(
+            (np.ones(len(self._arc_from)), (self._arc_from, self._arc_to)), (n, n)
+        )
+        _, label = connected_components(graph, directed=True, connection="strong")
+        self.served_edge = label == np.bincount(label).argmax()
+        self.served_edge &= network.length_m > 1.0
+        self.set_traveltimes(network.free_flow_time_s)
+        cells, self.region_xy = self._regions(cell_m)
+        self.region_of_edge = cells
+
+    def _regions(self, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Region (grid cell) of every edge by its centroid, and each region's target edge."""
+        ij = np.floor(self.network.centroid_xy / cell_m).astype(np.int64)
+        cells, region = np.unique(ij, axis=0, return_inverse=True)
+        region = region.ravel()
+        centre = (cells + 0.5) * cell_m
+        return region, centre
+
+    def region_targets(self) -> np.ndarray:
+        """Per region, the served edge nearest its cell centre (-1 if it has none)."""
+        served = np.flatnonzero(self.served_edge)
+        target = np.full(len(self.region_xy), -1, np.int64)
+        d = np.hypot(
+            *(self.network.centroid_xy[served] - self.region_xy[self.region_of_edge[served]]).T
+        )
+        order = np.lexsort((d, self.region_of_edge[served]))
+        reg = self.region_of_edge[served][order]
+        first = np.ones(len(order), bool)
+        first[1:] = reg[1:] != reg[:-1]
+        target[reg[first]] = served[order][first]
+        return target
+
+    def set_traveltimes(self, traveltime_s: np.ndarray) -> None:
+        """Edge travel times of the current period (seconds, per edge)."""
+        net = self.network
+        self.traveltime_s = np.asarray(traveltime_s, float)
+        pace = self.traveltime_s / net.length_m
+        w = np.maximum(self._arc_len * pace[self._arc_to], 1e-3)
+        n = net.n_edges
+        self._reverse = sp.csr_matrix((w, (self._arc_to, self._arc_from)), shape=(n, n))
+        self._forward = self._reverse.T.tocsr()
+
+    def _arc_via_m(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        key = a * self.network.n_edges + b
+        i = np.clip(np.searchsorted(self._arc_key, key), 0, len(self._arc_key) - 1)
+        return np.where(self._arc_key[i] == key, self._arc_via[i], 0.0)
+
+    def candidates(
+        self,
+        origin: np.ndarray,
+        origin_pos_m: np.ndarray,
+        budget_s: np.ndarray,
+        veh_edge: np.ndarray,
+        veh_pos_m: np.ndarray,
+        veh_delay_s: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Vehicle-request pairs whose pickup fits the budget.
+
+        ``budget_s[r]``: seconds from now until request ``r``'s pickup deadline; ``veh_delay_s[v]``:
+        seconds until vehicle ``v`` is free at ``veh_edge[v]``, ``veh_pos_m[v]``. Returns request
+        rows, vehicle rows, the approach time (from when the vehicle is free) and its distance.
+        """
+        net = self.network
+        length, tt = net.length_m, self.traveltime_s
+        empty = (np.zeros(0, np.int64),) * 2 + (np.zeros(0),) * 2
+        if len(origin) == 0 or len(veh_edge) == 0:
+            return empty
+        limit = float(np.max(budget_s + tt[origin]))
+        if limit <= 0:
+            return empty
+        sources, row_of = np.unique(origin, return_inverse=True)
+        dist, pred = dijkstra(self._reverse, indices=sources, limit=limit, return_predecessors=True)
+        rows = row_of.ravel()
+        # time from vehicle position to the origin position, per (request, vehicle)
+        head_s = (1.0 - veh_pos_m / length[veh_edge]) * tt[veh_edge]
+        tail_s = (1.0 - origin_pos_m / length[origin]) * tt[origin]
+        d = dist[rows][:, veh_edge]
+        approach = head_s[None, :] + d - tail_s[:, None]
+        same = veh_edge[None, :] == origin[:, None]
+        ahead = same & (veh_pos_m[None, :] <= origin_pos_m[:, None])
+        approach = np.where(
+            ahead,
+            (origin_pos_m[:, None] - veh_pos_m[None, :])
+            / length[origin][:, None]
+            * tt[origin][:, None],
+            approach,
+        )
+        # behind on the origin edge: around the block, via the best successor
+        loop = self._loop_s(dist, sources)[rows]
+        approach = np.where(
+            same & ~ahead, head_s[None, :] + loop[:, None] - tail_s[:, None], approach
+        )
+        ok = np.isfinite(approach) & (veh_delay_s[None, :] + approach <= budget_s[:, None])
+        r, v = np.nonzero(ok)
+        pickup_m = self._approach_m(
+            pred,
+            rows[r],
+            origin[r],
+            origin_pos_m[r],
+            veh_edge[v],
+            veh_pos_m[v],
+            (same & ahead)[r, v],
+        )
+        return r, v, approach[r, v], pickup_m
+
+    def _loop_s(self, dist: np.ndarray, sources: np.ndarray) -> np.ndarray:
+        """Shortest time from the end of each source edge back to its start."""
+        out = self._forward[sources]
+        rows = np.repeat(np.arange(len(sources)), np.diff(out.indptr))
+        total = out.data + dist[rows, out.indices]
+        best = np.full(len(sources), np.inf)
+        np.minimum.at(best, rows, total)
+        return best
+
+    def _approach_m(self, pred, row, origin, origin_pos, edge, pos, ahead) -> np.ndarray:
+        """Driven distance along the search tree from each vehicle to its request's origin."""
+        length = self.network.length_m
+        total = np.where(
+            ahead, origin_pos - pos, length[edge] - pos - (length[origin] - origin_pos)
+        )
+        cur = edge.copy()
+        active = ~ahead & (cur != origin)
+        for _ in range(self.network.n_edges):
+            if not active.any():
+                break
+            idx = np.flatnonzero(active)
+            nxt = pred[row[idx], cur[idx]]
+            bad = nxt < 0
+            nxt = np.where(bad, origin[idx], nxt)
+            total[idx] += self._arc_via_m(cur[idx], nxt) + length[nxt]
+            cur[idx] = nxt
+            active[idx] = ~bad & (nxt != origin[idx])
+        return np.maximum(total, 0.0)
+
+    def assign(
+        self,
+        origin: np.ndarray,
+        origin_pos_m: np.ndarray,
+        od_m: np.ndarray,
+        budget_s: np.ndarray,
+        veh_edge: np.ndarray,
+        veh_pos_m: np.ndarray,
+        veh_delay_s: np.ndarray,
+    ) -> Assignment:
+        """Profit-maximising matching of a batch's requests to vehicles (at most one each).
+
+        Only feasible pairs with positive profit are assigned.
+        """
+        r, v, approach_s, pickup_m = self.candidates(
+            origin, origin_pos_m, budget_s, veh_edge, veh_pos_m, veh_delay_s
+        )
+        profit = self.params.pair_profit(od_m[r], pickup_m)
+        keep = profit > 0
+        r, v, approach_s, pickup_m, profit = (a[keep] for a in (r, v, approach_s, pickup_m, profit))
+        if len(r) == 0:
+            z = np.zeros(0)
+            return Assignment(z.astype(np.int64), z.astype(np.int64), z, z, z, 0)
+        veh_used, vcol = np.unique(v, return_inverse=True)
+        cost = np.zeros((len(origin), len(veh_used)))
+        cost[r, vcol] = -profit
+        rows, cols = linear_sum_assignment(cost)
+        chosen = cost[rows, cols] < 0
+        rows, cols = rows[chosen], cols[chosen]
+        lookup = {(a, b): i for i, (a, b) in enumerate(zip(r, vcol))}
+        pick = np.array([lookup[(a, b)] for a, b in zip(rows, cols)], dtype=np.int64)
+        return Assignment(r[pick], v[pick], approach_s[pick], pickup_m[pick], profit[pick], len(r))
+
+    def rebalance(self, idle_edge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Moves of idle vehicles beyond their region's even share to regions below it.
+
+        Returns the moved vehicles' rows and their target edges; each surplus vehicle goes to the
+        nearest free slot of a region short of vehicles (an assignment on straight-line distance).
+        """
+        targets = self.region_targets()
+        regions = np.flatnonzero(targets >= 0)
+        if len(idle_edge) == 0 or len(regions) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        reg = self.region_of_edge[idle_edge]
+        share = len(idle_edge) // len(regions)
+        count = np.bincount(reg, minlength=len(targets))
+        surplus = []
+        for g in np.flatnonzero(count > share):
+            members = np.flatnonzero(reg == g)
+            surplus.append(members[share:])
+        movers = np.concatenate(surplus) if surplus else np.zeros(0, np.int64)
+        need = np.maximum(share - count[regions], 0)
+        slots = np.repeat(regions, need)
+        if len(movers) == 0 or len(slots) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        xy = self.network.centroid_xy[idle_edge[movers]]
+        d = np.hypot(*(xy[:, None, :] - self.region_xy[slots][None, :, :]).transpose(2, 0, 1))
+        rows, cols = linear_sum_assignment(d)
+        return movers[rows], targets[slots[cols]]

@@ -1,0 +1,76 @@
+"""Taxi requests for the fleet simulation from recorded trips: cleaned, timed, matched, routed."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+
+from .calibrate import CalibrationConfig, place_trips
+from .demand import scale_demand
+from .errors import InputError
+from .network import Network
+from .periods import DAY_S, assign_periods
+from .trips import TripFilter, read_trips
+
+
+def build_requests(
+    network: Network,
+    trip_files: str | Path | Sequence[str | Path],
+    begin_s: float = 0.0,
+    end_s: float = DAY_S,
+    pool: str = "none",
+    demand_scale: float = 1.0,
+    seed: int = 0,
+    boundary: str | Path | None = None,
+    columns: Mapping[str, str] | None = None,
+    trip_filter: TripFilter = TripFilter(),
+    progress: bool = False,
+) -> tuple[pd.DataFrame, sp.csr_matrix, Counter]:
+    """Requests of the simulated day, sorted by request time.
+
+    Trips are cleaned as for calibration, placed on the day by pickup time (``pool`` as in
+    calibration: ``weekdays``/``all`` fold days onto one by time of day), kept if requested in
+    ``[begin_s, end_s)``, scaled by ``demand_scale`` (:func:`sumo_scaling.demand.scale_demand`),
+    then matched and routed on the shortest-distance path.
+
+    Returns
+    -------
+    requests, route_matrix, dropped
+        ``requests`` has ``request_id``, ``request_time_s``, ``origin``/``destination`` (edge
+        rows), their ``_pos_m``, ``distance_m`` (network distance); ``route_matrix`` (requests x
+        edges) the route's edge fractions; ``dropped`` counts rows dropped by reason.
+    """
+    if not end_s > begin_s:
+        raise InputError(f"simulation end ({end_s} s) must be after its begin ({begin_s} s)")
+    trips, dropped = read_trips(
+        trip_files, network, boundary, columns, trip_filter, progress=progress
+    )
+    _, second, _ = assign_periods(trips.pickup_time.to_numpy(), 1.0 / 60.0, pool)
+    trips["request_time_s"] = second.astype(float)
+    window = (second >= max(begin_s, 0.0)) & (second < end_s)  # -1: not a pooled day
+    dropped["outside_simulated_time"] = int((~window).sum())
+    trips = trips[window].reset_index(drop=True)
+    trips = scale_demand(trips, demand_scale, begin_s, end_s, seed=seed)
+    if trips.empty:
+        raise InputError(f"no trips of {trip_files} fall between {begin_s} s and {end_s} s")
+    trips, a, _, _ = place_trips(network, trips, CalibrationConfig(), dropped, {}, progress)
+    order = np.argsort(trips.request_time_s.to_numpy(), kind="stable")
+    trips, a = trips.iloc[order].reset_index(drop=True), a[order]
+    requests = pd.DataFrame(
+        {
+            "request_id": [f"r{i}" for i in range(len(trips))],
+            "request_time_s": trips.request_time_s.to_numpy(),
+            "origin": network.index(trips.origin_edge),
+            "origin_pos_m": trips.origin_pos_m.to_numpy(),
+            "destination": network.index(trips.destination_edge),
+            "destination_pos_m": trips.destination_pos_m.to_numpy(),
+            "distance_m": trips.network_distance_m.to_numpy(),
+            "recorded_duration_s": trips.duration_s.to_numpy(),
+        }
+    )
+    return requests, a.tocsr(), dropped

@@ -1,0 +1,204 @@
+"""The AMoD fleet simulation in real libsumo on the midtown network with the shipped June trips."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sumo_scaling.controller import FleetController, OperatorParams
+from sumo_scaling.network import load_network
+from sumo_scaling.replay import replay, replay_table, speed_correction
+from sumo_scaling.requests import build_requests
+from sumo_scaling.simulation import (
+    PHANTOM,
+    SimulationConfig,
+    TravelTimes,
+    profit,
+    simulate,
+)
+from sumo_scaling.weights import write_weight_file
+
+BEGIN, END = 21 * 3600, 21 * 3600 + 1200
+
+
+@pytest.fixture(scope="module")
+def setup(midtown_net, root):
+    net = load_network(midtown_net)
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    requests, routes, _ = build_requests(net, trips, BEGIN, END, demand_scale=2.0, seed=3)
+    return net, requests, routes
+
+
+def _uniform(net, factor: float, tmp_path) -> TravelTimes:
+    path = write_weight_file(
+        tmp_path / f"weights_x{factor}.xml",
+        f"x{factor}",
+        net.edge_id,
+        np.array([0.0]),
+        86400.0,
+        factor * net.free_flow_time_s[None, :],
+    )
+    return TravelTimes.from_weight_file(path, net)
+
+
+def _run(setup, tmp_path, name="run", **kw):
+    net, requests, routes = setup
+    tt = kw.pop("traveltimes", None)
+    config = SimulationConfig(fleet=kw.pop("fleet", 25), begin_s=BEGIN, end_s=END, **kw)
+    return simulate(net, requests, routes, config, tt, tmp_path / name)
+
+
+def _tripinfo(path):
+    taxis, rides = {}, []
+    for _, el in ET.iterparse(path):
+        if el.tag == "tripinfo" and el.find("taxi") is not None:
+            taxis[el.get("id")] = (
+                float(el.get("routeLength")),
+                float(el.find("taxi").get("occupiedDistance")),
+            )
+        if el.tag == "personinfo":
+            r = el.find("ride")
+            rides.append(
+                (
+                    el.get("id"),
+                    r.get("vehicle"),
+                    float(r.get("waitingTime")),
+                    float(r.get("depart")),
+                    float(r.get("arrival")),
+                    float(r.get("routeLength")),
+                )
+            )
+    return taxis, rides
+
+
+@pytest.mark.parametrize("meso", [True, False], ids=["meso", "micro"])
+def test_fleet_obeys_operator_rules_in_sumo_tripinfo(setup, tmp_path, meso):
+    res = _run(setup, tmp_path, meso=meso)
+    k = res.kpis
+    assert k["complete"] and k["served"] > 20 and k["rejected"] > 0
+    taxis, rides = _tripinfo(res.written["tripinfo"])
+    served = [r for r in rides if not r[0].startswith(PHANTOM) and r[3] >= 0 and r[4] >= 0]
+    assert len(served) == k["served"]
+    # picked up within ΔT_max of the request time, by SUMO's own clock
+    assert max(r[2] for r in served) <= OperatorParams().max_wait_s
+    # no taxi carries two customers at once
+    by_taxi: dict[str, list] = {}
+    for r in rides:
+        if r[3] >= 0:
+            by_taxi.setdefault(r[1], []).append((r[3], r[4] if r[4] >= 0 else np.inf))
+    for legs in by_taxi.values():
+        legs.sort()
+        assert all(b[0] >= a[1] for a, b in zip(legs, legs[1:]))
+    # profit is the paper's formula on SUMO's distances
+    driven = sum(v[0] for v in taxis.values())
+    occupied = sum(v[1] for v in taxis.values())
+    occupied -= sum(r[5] for r in rides if r[0].startswith(PHANTOM) and r[5] > 0)
+    expected = profit(OperatorParams(), k["served"], occupied, driven, 25, (END - BEGIN) / 86400)
+    assert k["profit_usd"] == pytest.approx(expected, abs=1e-3)
+    assert json.loads(res.written["kpis"].read_text())["profit_usd"] == k["profit_usd"]
+
+
+def test_slower_network_serves_fewer_requests(setup, tmp_path):
+    net = setup[0]
+    free = _run(setup, tmp_path, "free", meso=True).kpis
+    slow = _run(setup, tmp_path, "slow", meso=True, traveltimes=_uniform(net, 2.5, tmp_path)).kpis
+    assert slow["served"] < free["served"]
+    assert slow["waiting_s"]["median"] > free["waiting_s"]["median"]
+
+
+def test_same_seed_same_kpis(setup, tmp_path):
+    a = _run(setup, tmp_path, "a", meso=True)
+    b = _run(setup, tmp_path, "b", meso=True)
+    assert a.written["kpis"].read_bytes() == b.written["kpis"].read_bytes()
+    assert a.written["requests"].read_bytes() == b.written["requests"].read_bytes()
+
+
+def test_replay_reproduces_a_uniform_factor(setup, tmp_path):
+    net, requests, _ = setup
+    tt = _uniform(net, 1.6, tmp_path)
+    trips = replay(net, requests, tt, BEGIN, END, meso=True, speed_correction=1.0)
+    free = replay(net, requests, TravelTimes.free_flow(net), BEGIN, END, meso=True)
+    table = replay_table(trips)
+    assert table["arrived"] == table["trips"] > 50
+    # simulated times follow the factor: 1.6 x the free-flow simulation, and close to the
+    # calibrated path times
+    ratio = trips.simulated_s.sum() / free.simulated_s.sum()
+    assert ratio == pytest.approx(1.6, rel=0.1)
+    # meso adds some delay; the replay's speed correction removes it
+    factor, tables = speed_correction(net, requests, tt, BEGIN, END, meso=True)
+    before, after = tables[0]["simulated_vs_calibrated"], tables[-1]["simulated_vs_calibrated"]
+    assert factor > 1.0 and after["median_s"] < before["median_s"]
+    assert after["median_s"] < 0.1 * trips.calibrated_s.median()
+
+
+def test_controller_takes_the_nearer_vehicle_and_respects_the_deadline(setup):
+    net = setup[0]
+    ctl = FleetController(net)
+    served = np.flatnonzero(ctl.served_edge)
+    origin = served[:1]
+    near = origin.copy()
+    far = served[np.argmax(np.hypot(*(net.centroid_xy[served] - net.centroid_xy[origin]).T))]
+    edges = np.array([far, near[0]])
+    pos = np.zeros(2)
+    a = ctl.assign(
+        origin, np.array([5.0]), np.array([2000.0]), np.array([360.0]), edges, pos, np.zeros(2)
+    )
+    assert list(a.vehicle) == [1]
+    none = ctl.assign(
+        origin, np.array([5.0]), np.array([2000.0]), np.array([-1.0]), edges, pos, np.zeros(2)
+    )
+    assert len(none.vehicle) == 0
+
+
+def test_bad_fleet_is_one_line_error(midtown_net, root, tmp_path, capsys):
+    from sumo_scaling.cli import main
+
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    code = main(
+        [
+            "simulate",
+            "--net",
+            str(midtown_net),
+            "--trips",
+            str(trips),
+            "--fleet",
+            "0",
+            "--out",
+            str(tmp_path / "x"),
+            "-q",
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "fleet" in err[0]
+
+
+def test_interrupted_run_is_marked_incomplete(setup, tmp_path, monkeypatch):
+    import libsumo
+
+    calls = {"n": 0}
+    real_step = libsumo.simulationStep
+
+    def step(t=0.0):
+        calls["n"] += 1
+        if calls["n"] == 300:
+            raise KeyboardInterrupt
+        return real_step(t)
+
+    monkeypatch.setattr(libsumo, "simulationStep", step)
+    res = _run(setup, tmp_path, "cut", meso=True)
+    kpis = json.loads(res.written["kpis"].read_text())
+    assert kpis["complete"] is False and kpis["failure"] == "interrupted"
+    assert kpis["simulated_s"] < END - BEGIN
+
+
+def test_config_validation():
+    from sumo_scaling.errors import InputError
+
+    with pytest.raises(InputError, match="fleet"):
+        SimulationConfig(fleet=0).validated()
+    with pytest.raises(InputError, match="begin"):
+        replace(SimulationConfig(), begin_s=100.0, end_s=50.0).validated()
