@@ -6,9 +6,14 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 - ``route``: trips routed per second, against libsumo ``simulation.findRoute`` on the same pairs;
 - ``fit``: fit time per period against trip count, per method and solver;
 - ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
-  end through the CLI, wall time and peak memory.
+  end through the CLI, wall time and peak memory;
+- ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
+- ``fleet``: whole fleet simulations at realistic demand (the March weekday resampled to
+  ~300,000 requests a day), 1,500 and 7,500 taxis, meso and micro, as real-time factor.
 
-Usage: ``python benchmarks/run_benchmarks.py [--sections match,route,fit,day] [--day-folds 0,5]``
+Usage: ``python benchmarks/run_benchmarks.py [--sections match,route,fit,day,controller,fleet]
+[--day-folds 0,5] [--fleet-window 08:00-09:00]``; sections not run keep their last result in the
+JSON file.
 """
 
 from __future__ import annotations
@@ -202,24 +207,104 @@ def bench_day(day_file, folds: int, tmp: Path) -> dict:
     }
 
 
+def bench_controller(net, factor: float, repeats: int = 20) -> dict:
+    """One batch on edge times of ``factor`` x free flow (Manhattan's MFM factors are 2-3)."""
+    from sumo_scaling.controller import FleetController
+
+    ctl = FleetController(net)
+    ctl.set_traveltimes(factor * net.free_flow_time_s)
+    rng = np.random.default_rng(0)
+    served = np.flatnonzero(ctl.served_edge)
+    veh = rng.choice(served, 1500)
+    busy = rng.random(1500) < 0.5
+    req = rng.choice(served, 150)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a = ctl.assign(
+            req,
+            0.5 * net.length_m[req],
+            rng.uniform(1000, 5000, 150),
+            rng.uniform(300, 360, 150),
+            veh,
+            0.5 * net.length_m[veh],
+            np.where(busy, rng.uniform(0, 300, 1500), 0.0),
+        )
+        times.append(time.perf_counter() - t)
+    return {
+        "traveltime_factor": factor,
+        "vehicles": 1500,
+        "requests": 150,
+        "assigned": int(len(a.vehicle)),
+        "candidate_pairs": int(a.n_candidates),
+        "batch_s_median": round(float(np.median(times)), 4),
+        "batch_s_max": round(float(np.max(times)), 4),
+    }
+
+
+def bench_fleet(net, window: str, fleets=(1500, 7500), modes=("meso", "micro")) -> list[dict]:
+    from sumo_scaling.requests import build_requests
+    from sumo_scaling.simulation import SimulationConfig, parse_clock, simulate
+
+    pooled, _, _ = build_requests(net, MARCH, 0, 86400, pool="weekdays", boundary=BOUNDARY)
+    scale = 300_000 / len(pooled)
+    lo, hi = (parse_clock(t) for t in window.split("-"))
+    requests, routes, _ = build_requests(
+        net, MARCH, lo, hi, pool="weekdays", demand_scale=scale, seed=1, boundary=BOUNDARY
+    )
+    out = []
+    for mode in modes:
+        for fleet in fleets:
+            cfg = SimulationConfig(fleet=fleet, begin_s=lo, end_s=hi, meso=mode == "meso")
+            res = simulate(net, requests, routes, cfg, progress=True)
+            k = res.kpis
+            row = {
+                "mode": mode,
+                "fleet": fleet,
+                "window": window,
+                "demand_scale": round(scale, 3),
+                "requests": k["requests"],
+                "served_share": k["served_share"],
+                "wall_s": round(res.wall_s, 1),
+                "real_time_factor": round(k["simulated_s"] / res.wall_s, 1),
+            }
+            print("fleet", row, flush=True)
+            out.append(row)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sections", default="match,route,fit,day")
     ap.add_argument("--day-trips", type=int, default=300_000)
     ap.add_argument("--day-folds", default="0,5")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results.json"))
+    ap.add_argument("--fleet-window", default="08:00-09:00")
+    ap.add_argument("--fleet-sizes", default="1500,7500")
+    ap.add_argument("--fleet-modes", default="meso,micro")
     args = ap.parse_args()
     sections = args.sections.split(",")
     net_file = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
     net = load_network(net_file)
-    result: dict = {
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
-        "date": time.strftime("%Y-%m-%d"),
-    }
+    previous = Path(args.json)
+    result: dict = json.loads(previous.read_text()) if previous.is_file() else {}
+    result["machine"] = {"python": platform.python_version(), "cpus": os.cpu_count()}
+    result["date"] = time.strftime("%Y-%m-%d")
+    if "controller" in sections:
+        result["controller"] = [bench_controller(net, f) for f in (1.0, 2.0)]
+        print("controller", result["controller"], flush=True)
+    if "fleet" in sections:
+        result["fleet"] = bench_fleet(
+            net,
+            args.fleet_window,
+            tuple(int(v) for v in args.fleet_sizes.split(",")),
+            tuple(args.fleet_modes.split(",")),
+        )
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        day_file = _day_file(tmp, args.day_trips)
-        trips, _ = read_trips(day_file, net, BOUNDARY)
+        calibration = {"match", "route", "fit", "day"} & set(sections)
+        day_file = _day_file(tmp, args.day_trips) if calibration else None
+        trips = read_trips(day_file, net, BOUNDARY)[0] if {"match", "route"} & calibration else None
         if "match" in sections:
             result["match"] = bench_match(net, trips)
             print("match", result["match"], flush=True)
@@ -232,7 +317,7 @@ def main() -> None:
             result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
             for r in result["day"]:
                 print("day", r, flush=True)
-    Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    previous.write_text(json.dumps(result, indent=2) + "\n")
     print_table(result)
 
 
@@ -258,6 +343,17 @@ def print_table(result: dict) -> None:
         print(
             f"| weekday {d['rows']:,} rows ({d['trips_used']:,} used), {d['folds']} folds | "
             f"{d['wall_s']} s, peak {d['peak_rss_gib']} GiB |"
+        )
+    for c in result.get("controller", []):
+        print(
+            f"| operator batch, {c['vehicles']} vehicles x {c['requests']} requests, edge times "
+            f"{c['traveltime_factor']} x free flow | "
+            f"{c['batch_s_median']} s median, {c['batch_s_max']} s max |"
+        )
+    for f in result.get("fleet", []):
+        print(
+            f"| fleet {f['fleet']} {f['mode']}, {f['window']}, {f['requests']:,} requests | "
+            f"{f['wall_s']} s wall, {f['real_time_factor']}x real time |"
         )
 
 

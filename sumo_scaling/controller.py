@@ -64,11 +64,20 @@ class FleetController:
         Operator parameters.
     cell_m
         Side of the rebalancing regions (the calibration's grid cells).
+    max_candidates
+        Vehicles considered per request: those that can reach it first (0: all in time).
     """
 
-    def __init__(self, network: Network, params: OperatorParams = OperatorParams(), cell_m=1000.0):
+    def __init__(
+        self,
+        network: Network,
+        params: OperatorParams = OperatorParams(),
+        cell_m: float = 1000.0,
+        max_candidates: int = 30,
+    ):
         self.network = network
         self.params = params
+        self.max_candidates = max_candidates
         n = network.n_edges
         self._arc_from, self._arc_to = network.arc_from, network.arc_to
         self._arc_len = network.arc_via_length_m + network.length_m[self._arc_to]
@@ -167,7 +176,15 @@ class FleetController:
         approach = np.where(
             same & ~ahead, head_s[None, :] + loop[:, None] - tail_s[:, None], approach
         )
-        ok = np.isfinite(approach) & (veh_delay_s[None, :] + approach <= budget_s[:, None])
+        arrive = np.where(np.isfinite(approach), veh_delay_s[None, :] + approach, np.inf)
+        ok = arrive <= budget_s[:, None]
+        if self.max_candidates and ok.shape[1] > self.max_candidates:
+            # only the vehicles that can be there first compete for a request
+            k = self.max_candidates
+            nearest = np.argpartition(arrive, k - 1, axis=1)[:, :k]
+            keep = np.zeros_like(ok)
+            np.put_along_axis(keep, nearest, True, axis=1)
+            ok &= keep
         r, v = np.nonzero(ok)
         pickup_m = self._approach_m(
             pred,
@@ -238,8 +255,9 @@ class FleetController:
         rows, cols = linear_sum_assignment(cost)
         chosen = cost[rows, cols] < 0
         rows, cols = rows[chosen], cols[chosen]
-        lookup = {(a, b): i for i, (a, b) in enumerate(zip(r, vcol))}
-        pick = np.array([lookup[(a, b)] for a, b in zip(rows, cols)], dtype=np.int64)
+        pair = np.full(cost.shape, -1, np.int64)
+        pair[r, vcol] = np.arange(len(r))
+        pick = pair[rows, cols]
         return Assignment(r[pick], v[pick], approach_s[pick], pickup_m[pick], profit[pick], len(r))
 
     def rebalance(self, idle_edge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

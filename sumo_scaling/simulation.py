@@ -239,10 +239,18 @@ class _Run:
             libsumo.vehicle.add(
                 vid, f"route:{vid}", typeID="taxi", depart="now", departPos=f"{p:.2f}", line="taxi"
             )
-            # a parking stop the idle taxi waits at (without one, it leaves at its edge's end)
-            libsumo.vehicle.setStop(
-                vid, eid, pos=float(self.net.length_m[e]), duration=0.0, flags=1
-            )
+            # a parking stop the idle taxi waits at (without one, it leaves at its edge's end),
+            # on the first lane it may stop on (lane 0 can be a bus lane)
+            for lane in range(libsumo.edge.getLaneNumber(eid)):
+                try:
+                    libsumo.vehicle.setStop(
+                        vid, eid, pos=float(self.net.length_m[e]), laneIndex=lane, flags=1
+                    )
+                    break
+                except libsumo.TraCIException:
+                    continue
+            else:
+                self._error(f"{vid}: no lane of {eid} to wait on")
         return _Fleet(ids, edge, pos, self.cfg.begin_s)
 
     def add_persons(self, until_s: float) -> list[int]:

@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pandas as pd
 import pytest
 from synthetic import make_trips
 
@@ -193,6 +194,21 @@ def test_june_burst_scenario(root, tmp_path):
     ins = summary["methods"]
     assert ins["ssm"]["in_sample"]["p50_s"] < ins["mfm"]["in_sample"]["p50_s"]
     assert ins["asm"]["in_sample"]["exact_share"] > ins["mfm"]["in_sample"]["exact_share"]
+    # the [simulate] sweep: fleets x networks, Fig. 5, and the replay check per network
+    sim = tmp_path / "june" / "simulation"
+    table = pd.read_csv(sim / "sweep.csv")
+    assert len(table) == 15 and table.complete.all()
+    assert set(table.network) == {"free", "mfm", "ssm", "asm", "rsm"}
+    for _, rows in table.groupby("network"):
+        rows = rows.sort_values("fleet")
+        assert rows.served.iloc[-1] > rows.served.iloc[0]
+    free = table[table.network == "free"].served.sum()
+    assert all(table[table.network == m].served.sum() < free for m in ("mfm", "ssm", "rsm"))
+    assert (sim / "fleet_sweep.png").is_file() and (sim / "mfm_100" / "kpis.json").is_file()
+    for report in json.loads((sim / "replay.json").read_text()):
+        first, last = report["rounds"][0], report["rounds"][-1]
+        med = "simulated_vs_calibrated"
+        assert last[med]["median_s"] <= first[med]["median_s"]
 
 
 def test_march_typical_weekday_scenario(root, tmp_path):
