@@ -17,6 +17,9 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .network import Network
 
+#: Shortest edge a taxi waits on: room for a pickup and a drop-off stop more than a vehicle apart.
+MIN_WAIT_EDGE_M = 20.0
+
 
 @dataclass(frozen=True)
 class OperatorParams:
@@ -59,7 +62,8 @@ class FleetController:
     ----------
     network
         The road network; only its largest strongly connected part is served
-        (:attr:`served_edge`), so that every planned trip has a route.
+        (:attr:`served_edge`), so that every planned trip has a route; taxis wait on the served
+        edges of at least :data:`MIN_WAIT_EDGE_M` (:attr:`wait_edge`).
     params
         Operator parameters.
     cell_m
@@ -90,21 +94,26 @@ class FleetController:
         _, label = connected_components(graph, directed=True, connection="strong")
         self.served_edge = label == np.bincount(label).argmax()
         self.served_edge &= network.length_m > 1.0
+        self.wait_edge = self.served_edge & (network.length_m >= MIN_WAIT_EDGE_M)
+        self.wait_next = self._wait_successors()
         self.set_traveltimes(network.free_flow_time_s)
-        cells, self.region_xy = self._regions(cell_m)
-        self.region_of_edge = cells
-
-    def _regions(self, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """Region (grid cell) of every edge by its centroid, and each region's target edge."""
-        ij = np.floor(self.network.centroid_xy / cell_m).astype(np.int64)
+        ij = np.floor(network.centroid_xy / cell_m).astype(np.int64)
         cells, region = np.unique(ij, axis=0, return_inverse=True)
-        region = region.ravel()
-        centre = (cells + 0.5) * cell_m
-        return region, centre
+        self.region_of_edge = region.ravel()
+        self.region_xy = (cells + 0.5) * cell_m
+        self.region_target = self._region_targets()
 
-    def region_targets(self) -> np.ndarray:
-        """Per region, the served edge nearest its cell centre (-1 if it has none)."""
-        served = np.flatnonzero(self.served_edge)
+    def _wait_successors(self) -> np.ndarray:
+        """Per edge, one following edge a taxi may wait on (-1: none)."""
+        ok = self.wait_edge[self._arc_from] & self.wait_edge[self._arc_to]
+        nxt = np.full(self.network.n_edges, -1, np.int64)
+        nxt[self._arc_from[ok][::-1]] = self._arc_to[ok][::-1]  # the first arc of each edge
+        return nxt
+
+    def _region_targets(self) -> np.ndarray:
+        """Per region (grid cell), the edge nearest its centre that a rebalanced taxi is sent to
+        (a waiting edge followed by another; -1 if the region has none)."""
+        served = np.flatnonzero(self.wait_edge & (self.wait_next >= 0))
         target = np.full(len(self.region_xy), -1, np.int64)
         d = np.hypot(
             *(self.network.centroid_xy[served] - self.region_xy[self.region_of_edge[served]]).T
@@ -266,7 +275,7 @@ class FleetController:
         Returns the moved vehicles' rows and their target edges; each surplus vehicle goes to the
         nearest free slot of a region short of vehicles (an assignment on straight-line distance).
         """
-        targets = self.region_targets()
+        targets = self.region_target
         regions = np.flatnonzero(targets >= 0)
         if len(idle_edge) == 0 or len(regions) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)

@@ -224,7 +224,7 @@ class _Run:
         import libsumo
 
         rng = np.random.default_rng(self.cfg.seed)
-        served = np.flatnonzero(self.ctl.served_edge & (self.net.length_m >= 20.0))
+        served = np.flatnonzero(self.ctl.wait_edge)
         if len(served) == 0:
             raise InputError(f"{self.net.path}: no connected edge long enough for taxis")
         w = self.net.length_m[served]
@@ -254,9 +254,8 @@ class _Run:
         return _Fleet(ids, edge, pos, self.cfg.begin_s)
 
     def add_persons(self, until_s: float) -> list[int]:
-        """Persons for the requests up to ``until_s``; requests the operator cannot route are
-        marked unroutable and never enter SUMO."""
-        import libsumo
+        """Persons for the requests up to ``until_s``; requests the operator cannot route (and in
+        meso, rides within one edge) are marked unroutable and never enter SUMO."""
 
         req, added = self.req, []
         t = req.request_time_s.to_numpy()
@@ -265,27 +264,37 @@ class _Run:
             i = self.next_request
             self.next_request += 1
             o, d = int(req.origin.iat[i]), int(req.destination.iat[i])
-            if not (served[o] and served[d]):
+            # meso cannot drop off a ride that stays within one segment (see _add_phantom)
+            if not (served[o] and served[d]) or (self.cfg.meso and o == d):
                 self.status[i] = "unroutable"
                 continue
             pid = req.request_id.iat[i]
-            try:
-                libsumo.person.add(pid, self.net.edge_id[o], float(req.origin_pos_m.iat[i]), t[i])
-                stage = libsumo.TraCIStage(
-                    libsumo.STAGE_DRIVING,
-                    line="taxi",
-                    edges=[self.net.edge_id[d]],
-                    arrivalPos=float(req.destination_pos_m.iat[i]),
-                    destStop="",
-                )
-                libsumo.person.appendStage(pid, stage)
-            except libsumo.TraCIException as exc:
-                self._error(f"request {pid}: {exc}")
+            arrival = float(req.destination_pos_m.iat[i])
+            if not self._add_rider(pid, o, float(req.origin_pos_m.iat[i]), t[i], d, arrival):
                 self.status[i] = "unroutable"
                 continue
-            self.dest[pid] = (d, float(req.destination_pos_m.iat[i]))
+            self.dest[pid] = (d, arrival)
             added.append(i)
         return added
+
+    def _add_rider(self, pid: str, edge: int, pos: float, depart: float, to: int, arrival: float):
+        """A SUMO person waiting from ``depart`` for a taxi ride; False if SUMO refuses it."""
+        import libsumo
+
+        try:
+            libsumo.person.add(pid, self.net.edge_id[edge], float(pos), float(depart))
+            stage = libsumo.TraCIStage(
+                libsumo.STAGE_DRIVING,
+                line="taxi",
+                edges=[self.net.edge_id[to]],
+                arrivalPos=float(arrival),
+                destStop="",
+            )
+            libsumo.person.appendStage(pid, stage)
+        except libsumo.TraCIException as exc:
+            self._error(f"person {pid}: {exc}")
+            return False
+        return True
 
     def _error(self, msg: str) -> None:
         self.counts["libsumo_errors"] += 1
@@ -450,27 +459,16 @@ class _Run:
                 self._add_phantom(fleet, int(m), int(tgt), now)
 
     def _add_phantom(self, fleet: _Fleet, v: int, edge: int, now: float) -> None:
-        """A placeholder ride at ``edge`` that sends taxi ``v`` there to idle."""
-        import libsumo
-
+        """A placeholder ride from ``edge`` that sends taxi ``v`` there, to idle just after it."""
         pid = f"{PHANTOM}{self.n_phantom}"
         self.n_phantom += 1
-        length = float(self.net.length_m[edge])
-        pos = 0.5 * length
-        try:
-            libsumo.person.add(pid, self.net.edge_id[edge], pos, now)
-            stage = libsumo.TraCIStage(
-                libsumo.STAGE_DRIVING,
-                line="taxi",
-                edges=[self.net.edge_id[edge]],
-                arrivalPos=min(pos + 1.0, length),
-                destStop="",
-            )
-            libsumo.person.appendStage(pid, stage)
-        except libsumo.TraCIException as exc:
-            self._error(f"placeholder ride for {fleet.ids[v]}: {exc}")
+        # the ride ends on the next edge: in meso, a ride that starts and ends in the same
+        # segment never drops its person off, and the taxi leaves the network with it
+        nxt = int(self.ctl.wait_next[edge])
+        pos, arrival = 0.5 * self.net.length_m[edge], 0.5 * self.net.length_m[nxt]
+        if not self._add_rider(pid, edge, pos, now, nxt, arrival):
             return
-        self.dest[pid] = (edge, min(pos + 1.0, length))
+        self.dest[pid] = (nxt, arrival)
         self.phantom_pending.append((pid, v))
         fleet.queue[v].append(pid)
         crow_m = np.hypot(*(self.net.centroid_xy[edge] - self.net.centroid_xy[fleet.free_edge[v]]))
@@ -484,9 +482,7 @@ class _Run:
 
         if not self.phantom_pending:
             return
-        for r in libsumo.person.getTaxiReservations(1):
-            for p in r.persons:
-                self.res_id[p] = r.id
+        self._states()
         for pid, v in self.phantom_pending:
             vid = fleet.ids[v]
             try:

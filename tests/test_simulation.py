@@ -102,6 +102,21 @@ def test_fleet_obeys_operator_rules_in_sumo_tripinfo(setup, tmp_path, meso):
     assert json.loads(res.written["kpis"].read_text())["profit_usd"] == k["profit_usd"]
 
 
+@pytest.mark.parametrize("meso", [True, False], ids=["meso", "micro"])
+def test_rebalancing_moves_idle_taxis(setup, tmp_path, meso):
+    op = OperatorParams(rebalance_s=300.0)
+    res = _run(setup, tmp_path, f"rebalance{meso}", meso=meso, operator=op, fleet=40)
+    k = res.kpis
+    assert k["complete"] and k["rebalancing_moves"] > 0 and k["km"]["repositioning"] > 0
+    if meso:  # placeholder rides used to crash libsumo here
+        assert k["libsumo_errors"] == 0
+    # placeholder rides are not customers
+    assert k["served"] == int((res.requests.status == "served").sum())
+    assert res.vehicles.repositioning_m.sum() == pytest.approx(
+        1000 * k["km"]["repositioning"], abs=1
+    )
+
+
 def test_slower_network_serves_fewer_requests(setup, tmp_path):
     net = setup[0]
     free = _run(setup, tmp_path, "free", meso=True).kpis
