@@ -8,7 +8,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, write_text_atomic
+from .periods import POOLS
 
 EXIT_INPUT = 2
 
@@ -150,8 +151,6 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     out = Path(args.out)
     if args.speed_correction == "auto":
         config, report = corrected_config(net, requests, tt, config)
-        from .errors import write_text_atomic
-
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "replay.json", json.dumps(report, indent=2) + "\n")
         first, last = report["rounds"][0], report["rounds"][-1]
@@ -179,6 +178,10 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if not k["complete"]:
         print(f"run incomplete: {k['failure']}", file=sys.stderr)
     print(f"results written to {out}")
+
+
+def _add_pool(p: argparse.ArgumentParser, help_text: str) -> None:
+    p.add_argument("--pool", choices=POOLS, default="none", help=help_text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -209,12 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-speed-kmh", type=float, default=1.609, help="S_min (1 mph)")
     p.add_argument("--folds", type=int, default=5, help="cross-validation folds (0: none)")
     p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
-    p.add_argument(
-        "--pool",
-        choices=("none", "weekdays", "all"),
-        default="none",
-        help="fold days onto one by time of day",
-    )
+    _add_pool(p, "fold days onto one by time of day")
     p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
     p.add_argument("--timezone", default="America/New_York", help="time zone of naive times")
     p.add_argument("--seed", type=int, default=0, help="seed of the folds")
@@ -242,12 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--demand-scale", type=float, default=1.0, help="resample K times as many requests"
     )
-    p.add_argument(
-        "--pool",
-        choices=("none", "weekdays", "all"),
-        default="none",
-        help="fold days onto one by time of day, as in calibration",
-    )
+    _add_pool(p, "fold days onto one by time of day, as in calibration")
     p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
     p.add_argument("--cell-m", type=float, default=1000.0, help="rebalancing region size")
     p.add_argument(

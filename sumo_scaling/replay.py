@@ -55,11 +55,14 @@ def replay(
     meso: bool = False,
     speed_correction: float = 1.0,
     seed: int = 0,
+    routes: list[tuple[str, ...]] | None = None,
 ) -> pd.DataFrame:
     """Drive the requests of ``[begin_s, end_s)`` as plain vehicles; one row per trip.
 
     Columns: ``request_id``, ``recorded_s``, ``calibrated_s`` (route time on the period's edge
-    times), ``simulated_s`` (SUMO's tripinfo duration, NaN if it did not arrive).
+    times), ``simulated_s`` (SUMO's tripinfo duration, NaN if it did not arrive). The routes
+    (found with findRoute unless given) are kept in ``attrs["routes"]`` for another replay of
+    the same trips.
     """
     import libsumo
 
@@ -74,7 +77,8 @@ def replay(
         tripinfo = work / "tripinfo.xml"
         start_sumo(network, work, config, tripinfo)
         try:
-            routes = _routes(network, sel)
+            if routes is None:
+                routes = _routes(network, sel)
             apply_traveltimes(network, tt, speed_correction)
             calibrated = np.full(len(sel), np.nan)
             for i, route in enumerate(routes):
@@ -104,7 +108,7 @@ def replay(
             if el.tag == "tripinfo" and float(el.get("arrival", -1)) >= 0:
                 simulated[el.get("id").removeprefix("replay:")] = float(el.get("duration"))
             el.clear()
-    return pd.DataFrame(
+    trips = pd.DataFrame(
         {
             "request_id": sel.request_id,
             "recorded_s": sel.recorded_duration_s.to_numpy(),
@@ -112,6 +116,8 @@ def replay(
             "simulated_s": sel.request_id.map(simulated).to_numpy(float),
         }
     )
+    trips.attrs["routes"] = routes
+    return trips
 
 
 def replay_table(trips: pd.DataFrame) -> dict:
@@ -145,9 +151,11 @@ def speed_correction(
 
     Returns the factor and the replay table of every round (the first uncorrected).
     """
-    factor, tables = 1.0, []
+    factor, tables, routes = 1.0, [], None
     for _ in range(rounds + 1):
-        table = replay_table(replay(network, requests, traveltimes, begin_s, end_s, meso, factor))
+        trips = replay(network, requests, traveltimes, begin_s, end_s, meso, factor, routes=routes)
+        routes = trips.attrs["routes"]
+        table = replay_table(trips)
         table["speed_correction"] = round(factor, 4)
         tables.append(table)
         ratio = table["simulated_over_calibrated"]

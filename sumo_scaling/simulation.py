@@ -211,12 +211,10 @@ class _Run:
         self.res_id: dict[str, str] = {}
         self.dest: dict[str, tuple[int, float]] = {}
         self.deadlines: list[tuple[float, str]] = []
-        self.onboard: set[str] = set()
         self.phantom_pending: list[tuple[str, int]] = []
         self.phantom_active: dict[str, tuple[int, float]] = {}
         self.reposition_m = np.zeros(config.fleet)
         self.n_phantom = 0
-        self.od_time_s = np.zeros(n)
         self.next_request = 0
 
     # --- setup -------------------------------------------------------------------------------
@@ -369,9 +367,7 @@ class _Run:
     def _dispatch(self, fleet: _Fleet, v: int, pid: str, state: dict[str, int]) -> bool:
         import libsumo
 
-        seq = []
-        for p in fleet.queue[v] + [pid]:
-            seq += [self.res_id[p]] * (1 if state.get(p, 0) & 8 else 2)
+        seq = self._sequence(fleet.queue[v] + [pid], state)
         try:
             libsumo.vehicle.dispatchTaxi(fleet.ids[v], seq)
         except libsumo.TraCIException as exc:
@@ -379,6 +375,10 @@ class _Run:
             return False
         fleet.queue[v].append(pid)
         return True
+
+    def _sequence(self, persons: list[str], state: dict[str, int]) -> list[str]:
+        """A taxi's dispatch list: a customer on board once (drop-off), others twice."""
+        return [self.res_id[p] for p in persons for _ in range(1 if state.get(p, 0) & 8 else 2)]
 
     def _remove(self, pid: str) -> None:
         import libsumo
@@ -408,10 +408,7 @@ class _Run:
             self._remove(pid)
             fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
             state = self._states()
-            seq = []
-            for p in fleet.queue[v]:
-                if p in state:
-                    seq += [self.res_id[p]] * (1 if state[p] & 8 else 2)
+            seq = self._sequence([p for p in fleet.queue[v] if p in state], state)
             try:
                 if seq:
                     libsumo.vehicle.dispatchTaxi(fleet.ids[v], seq)
@@ -789,17 +786,13 @@ def summarise(run: _Run, tripinfo: Path, statistics: Path, sim_end, complete, fa
         "taxis_left_network": left,
         "libsumo_errors": int(run.counts["libsumo_errors"]),
         "libsumo_error_messages": run.errors,
-        "config": _config_dict(cfg),
+        "config": asdict(cfg),
     }
     return SimulationResult(kpis, table, vehicles, 0.0)
 
 
 def _round(v: float, nd: int = 4) -> float:
     return round(float(v), nd)
-
-
-def _config_dict(cfg: SimulationConfig) -> dict:
-    return asdict(cfg)
 
 
 def write_results(result: SimulationResult, out: Path, tripinfo_tmp: Path, name: str) -> dict:
