@@ -264,3 +264,35 @@ def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
         "[calibration]\nrsm_inner_folds = 1\n"
     )
     _assert_clean_error(cli("run", bad), "rsm_inner_folds must be at least 2")
+
+
+def test_bad_simulate_options(midtown_net, midtown_trips, tmp_path):
+    base = ["simulate", "--net", midtown_net, "--trips", midtown_trips, "--out", tmp_path / "s"]
+    cases = (
+        (["--fleet", "0"], ("fleet",)),
+        (["--fleet", "5", "--begin", "25:99"], ("--begin", "HH:MM")),
+        (["--fleet", "5", "--begin", "10:00", "--end", "09:00"], ("begin", "end")),
+        (["--fleet", "5", "--speed-correction", "fast"], ("--speed-correction",)),
+        (["--fleet", "5", "--demand-scale", "-2"], ("demand scale",)),
+        (["--fleet", "5", "--weights", tmp_path / "none.xml"], ("weight file",)),
+    )
+    for extra, words in cases:
+        _assert_clean_error(cli(*base, *extra, "-q"), *words)
+
+
+def test_bad_simulate_section(tmp_path):
+    head = (
+        '[network]\nnet = "x.net.xml"\n[trips]\nfiles = ["t.csv"]\n'
+        '[calibration]\nmethods = ["mfm"]\n'
+    )
+    cases = (
+        ("fleets = [0]", "fleets"),
+        ('networks = ["ssm"]', "not calibrated"),
+        ("demand_scale = -1", "demand_scale"),
+        ('begin = "noon"', "HH:MM"),
+        ("colour = 3", "unknown key"),
+    )
+    for line, word in cases:
+        bad = tmp_path / "bad_sim.toml"
+        bad.write_text(head + "[simulate]\n" + line + "\n")
+        _assert_clean_error(cli("run", bad), word)
