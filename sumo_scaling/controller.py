@@ -16,6 +16,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .network import Network
+from .routing import closing_arcs
 
 #: Shortest edge a taxi waits on: room for a pickup and a drop-off stop more than a vehicle apart.
 MIN_WAIT_EDGE_M = 20.0
@@ -207,13 +208,8 @@ class FleetController:
         return r, v, approach[r, v], pickup_m
 
     def _loop_s(self, dist: np.ndarray, sources: np.ndarray) -> np.ndarray:
-        """Shortest time from the end of each source edge back to its start."""
-        out = self._forward[sources]
-        rows = np.repeat(np.arange(len(sources)), np.diff(out.indptr))
-        total = out.data + dist[rows, out.indices]
-        best = np.full(len(sources), np.inf)
-        np.minimum.at(best, rows, total)
-        return best
+        """Shortest time from the end of each source edge back to its end (around the block)."""
+        return closing_arcs(dist, self._forward[sources])[0]
 
     def _approach_m(self, pred, row, origin, origin_pos, edge, pos, ahead) -> np.ndarray:
         """Driven distance along the search tree from each vehicle to its request's origin."""

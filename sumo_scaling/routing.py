@@ -65,15 +65,7 @@ class Router:
 
     def _cycle(self, dist: np.ndarray, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shortest way from each source edge back onto itself: length and last edge before it."""
-        into = self._into[sources]
-        rows = np.repeat(np.arange(len(sources)), np.diff(into.indptr))
-        total = dist[rows, into.indices] + into.data
-        best = np.full(len(sources), np.inf)
-        np.minimum.at(best, rows, total)
-        pred = np.full(len(sources), -1, np.int64)
-        hit = total <= best[rows]
-        pred[rows[hit]] = into.indices[hit]
-        return best, pred
+        return closing_arcs(dist, self._into[sources])
 
     def _pair_distance(self, dist, cyc, row, o, po, d, pd_):
         """Route length between positions ``po`` on ``o`` and ``pd_`` on ``d``."""
@@ -236,6 +228,23 @@ class Router:
         frac[first_i] = (lo_ - po[tid]) / lo_
         frac[last_i] = np.where(first_i == last_i, (pd_[tid] - po[tid]) / lo_, pd_[tid] / ld_)
         return ptr, ed, np.clip(frac, 0.0, 1.0)
+
+
+def closing_arcs(dist: np.ndarray, arcs: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """Best way to close a loop at each search's source.
+
+    Row ``i`` of ``arcs`` holds the arcs that close search ``i``'s loop (weight in ``data``, the
+    other end in ``indices``) and ``dist[i]`` the search's distances; returns the shortest
+    ``dist + arc`` per row and the arc end that gives it (-1: none).
+    """
+    rows = np.repeat(np.arange(arcs.shape[0]), np.diff(arcs.indptr))
+    total = dist[rows, arcs.indices] + arcs.data
+    best = np.full(arcs.shape[0], np.inf)
+    np.minimum.at(best, rows, total)
+    end = np.full(arcs.shape[0], -1, np.int64)
+    hit = total <= best[rows]
+    end[rows[hit]] = arcs.indices[hit]
+    return best, end
 
 
 def findroute_distance_routes(
