@@ -38,20 +38,8 @@ _SECTIONS = {
     "calibration": {f.name for f in fields(CalibrationConfig)} - {"trip_filter"},
     "filter": {f.name for f in fields(TripFilter)} - {"timezone"},
     "output": {"dir"},
-    "simulate": {
-        "fleets",
-        "networks",
-        "begin",
-        "end",
-        "demand_scale",
-        "seed",
-        "meso",
-        "speed_correction",
-        "cell_m",
-        "pickup_duration_s",
-        "dropoff_duration_s",
-        "max_open_per_vehicle",
-    }
+    "simulate": {"fleets", "networks", "begin", "end", "demand_scale"}
+    | ({f.name for f in fields(SimulationConfig)} - {"fleet", "begin_s", "end_s", "operator"})
     | {f.name for f in fields(OperatorParams)},
 }
 
