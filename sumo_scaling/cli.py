@@ -132,6 +132,13 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         operator=OperatorParams(),
         cell_m=args.cell_m,
     ).validated()
+    if args.speed_correction != "auto":
+        try:
+            config = replace(config, speed_correction=float(args.speed_correction)).validated()
+        except ValueError:
+            raise InputError(
+                f"--speed-correction must be a number or 'auto', got {args.speed_correction!r}"
+            ) from None
     tt = (
         TravelTimes.from_weight_file(args.weights, net)
         if args.weights
@@ -160,13 +167,6 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
             f"{last['simulated_vs_calibrated']['median_s']:.1f} s with speed correction "
             f"{config.speed_correction}"
         )
-    else:
-        try:
-            config = replace(config, speed_correction=float(args.speed_correction)).validated()
-        except ValueError:
-            raise InputError(
-                f"--speed-correction must be a number or 'auto', got {args.speed_correction!r}"
-            ) from None
     res = simulate(net, requests, routes, config, tt, out, progress=not args.quiet)
     k = res.kpis
     print(
