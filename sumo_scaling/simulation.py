@@ -190,6 +190,7 @@ class _Fleet:
         self.free_s = np.full(len(ids), now)
         self.free_edge = edge.copy()
         self.free_pos = pos.copy()
+        self.gone = np.zeros(len(ids), bool)  # left the network
 
 
 class _Run:
@@ -305,6 +306,8 @@ class _Run:
         import libsumo
 
         state = self._states()
+        alive = set(libsumo.vehicle.getTaxiFleet(-1))
+        fleet.gone |= np.array([v not in alive for v in fleet.ids])
         for i, q in enumerate(fleet.queue):
             if q:
                 fleet.queue[i] = [p for p in q if p in state]
@@ -329,7 +332,7 @@ class _Run:
             if self.status[i] == "pending" and i not in waiting:
                 self.status[i] = "lost_in_sumo"
         open_n = np.array([len(q) for q in fleet.queue])
-        avail = np.flatnonzero(open_n < self.cfg.max_open_per_vehicle)
+        avail = np.flatnonzero((open_n < self.cfg.max_open_per_vehicle) & ~fleet.gone)
         assigned: set[int] = set()
         if waiting and len(avail):
             rows = np.array(waiting)
@@ -446,7 +449,11 @@ class _Run:
     # --- rebalancing -------------------------------------------------------------------------
     def rebalance(self, fleet: _Fleet, now: float) -> None:
 
-        idle = [i for i, q in enumerate(fleet.queue) if not q and fleet.free_s[i] <= now]
+        idle = [
+            i
+            for i, q in enumerate(fleet.queue)
+            if not q and fleet.free_s[i] <= now and not fleet.gone[i]
+        ]
         idle = np.array(idle, dtype=np.int64)
         if len(idle) == 0:
             return

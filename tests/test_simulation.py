@@ -110,6 +110,8 @@ def test_rebalancing_moves_idle_taxis(setup, tmp_path, meso):
     assert k["complete"] and k["rebalancing_moves"] > 0 and k["km"]["repositioning"] > 0
     if meso:  # placeholder rides used to crash libsumo here
         assert k["libsumo_errors"] == 0
+    # a taxi that left the network is never given a request again
+    assert not any("is not known" in m for m in k["libsumo_error_messages"])
     # placeholder rides are not customers
     assert k["served"] == int((res.requests.status == "served").sum())
     assert res.vehicles.repositioning_m.sum() == pytest.approx(
