@@ -20,6 +20,9 @@ from .routing import closing_arcs
 
 #: Shortest edge a taxi waits on: room for a pickup and a drop-off stop more than a vehicle apart.
 MIN_WAIT_EDGE_M = 20.0
+#: A busy taxi is not sent to a pickup this close to its last drop-off: SUMO takes the pickup stop
+#: first, where the new customer cannot board the still full taxi.
+MIN_STOP_GAP_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -149,12 +152,14 @@ class FleetController:
         veh_edge: np.ndarray,
         veh_pos_m: np.ndarray,
         veh_delay_s: np.ndarray,
+        veh_busy: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Vehicle-request pairs whose pickup fits the budget.
 
         ``budget_s[r]``: seconds from now until request ``r``'s pickup deadline; ``veh_delay_s[v]``:
-        seconds until vehicle ``v`` is free at ``veh_edge[v]``, ``veh_pos_m[v]``. Returns request
-        rows, vehicle rows, the approach time (from when the vehicle is free) and its distance.
+        seconds until vehicle ``v`` is free at ``veh_edge[v]``, ``veh_pos_m[v]``; ``veh_busy[v]``:
+        whether it gets there with a customer to drop off. Returns request rows, vehicle rows, the
+        approach time (from when the vehicle is free) and its distance.
         """
         net = self.network
         length, tt = net.length_m, self.traveltime_s
@@ -188,6 +193,9 @@ class FleetController:
         )
         arrive = np.where(np.isfinite(approach), veh_delay_s[None, :] + approach, np.inf)
         ok = arrive <= budget_s[:, None]
+        merged = same & (np.abs(origin_pos_m[:, None] - veh_pos_m[None, :]) <= MIN_STOP_GAP_M)
+        if veh_busy is not None:
+            ok &= ~(merged & veh_busy[None, :])
         if self.max_candidates and ok.shape[1] > self.max_candidates:
             # only the vehicles that can be there first compete for a request
             k = self.max_candidates
@@ -240,13 +248,14 @@ class FleetController:
         veh_edge: np.ndarray,
         veh_pos_m: np.ndarray,
         veh_delay_s: np.ndarray,
+        veh_busy: np.ndarray | None = None,
     ) -> Assignment:
         """Profit-maximising matching of a batch's requests to vehicles (at most one each).
 
-        Only feasible pairs with positive profit are assigned.
+        Only feasible pairs with positive profit are assigned; see :meth:`candidates`.
         """
         r, v, approach_s, pickup_m = self.candidates(
-            origin, origin_pos_m, budget_s, veh_edge, veh_pos_m, veh_delay_s
+            origin, origin_pos_m, budget_s, veh_edge, veh_pos_m, veh_delay_s, veh_busy
         )
         profit = self.params.pair_profit(od_m[r], pickup_m)
         keep = profit > 0

@@ -187,7 +187,7 @@ class _Fleet:
         self.ids = ids
         self.row = {v: i for i, v in enumerate(ids)}
         self.queue: list[list[str]] = [[] for _ in ids]
-        self.free_s = np.full(len(ids), now)
+        self.free_s = np.full(len(ids), float(now))
         self.free_edge = edge.copy()
         self.free_pos = pos.copy()
         self.gone = np.zeros(len(ids), bool)  # left the network
@@ -346,13 +346,14 @@ class _Run:
                 fleet.free_edge[avail],
                 fleet.free_pos[avail],
                 np.maximum(fleet.free_s[avail] - now, 0.0),
+                open_n[avail] > 0,
             )
             self.counts["candidate_pairs"] += result.n_candidates
             od_s = self.route[rows[result.request]] @ self.ctl.traveltime_s
             for k, (ri, vi) in enumerate(zip(result.request, result.vehicle)):
                 i, v = int(rows[ri]), int(avail[vi])
                 pid = req.request_id.iat[i]
-                if self._dispatch(fleet, v, pid, state):
+                if self._dispatch(fleet, v, pid):
                     assigned.add(i)
                     self.status[i] = "assigned"
                     self.vehicle[i] = fleet.ids[v]
@@ -367,21 +368,18 @@ class _Run:
                 self.status[i] = "rejected"
                 self._remove(self.req.request_id.iat[i])
 
-    def _dispatch(self, fleet: _Fleet, v: int, pid: str, state: dict[str, int]) -> bool:
+    def _dispatch(self, fleet: _Fleet, v: int, pid: str) -> bool:
         import libsumo
 
-        seq = self._sequence(fleet.queue[v] + [pid], state)
+        # only the new reservation: SUMO appends its stops after the taxi's current ones (naming
+        # the current customers too would rebuild every stop, which crashes libsumo in meso)
         try:
-            libsumo.vehicle.dispatchTaxi(fleet.ids[v], seq)
+            libsumo.vehicle.dispatchTaxi(fleet.ids[v], [self.res_id[pid]] * 2)
         except libsumo.TraCIException as exc:
             self._error(f"dispatch {pid} to {fleet.ids[v]}: {exc}")
             return False
         fleet.queue[v].append(pid)
         return True
-
-    def _sequence(self, persons: list[str], state: dict[str, int]) -> list[str]:
-        """A taxi's dispatch list: a customer on board once (drop-off), others twice."""
-        return [self.res_id[p] for p in persons for _ in range(1 if state.get(p, 0) & 8 else 2)]
 
     def _remove(self, pid: str) -> None:
         import libsumo
@@ -409,16 +407,13 @@ class _Run:
             self.status[i] = "late"
             v = fleet.row[self.vehicle[i]]
             self._remove(pid)
+            # SUMO drops the cancelled stops and keeps the taxi's other customers
             fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
-            state = self._states()
-            seq = self._sequence([p for p in fleet.queue[v] if p in state], state)
-            try:
-                if seq:
-                    libsumo.vehicle.dispatchTaxi(fleet.ids[v], seq)
-                elif not self.cfg.meso:
+            if not fleet.queue[v] and not self.cfg.meso:
+                try:
                     self._park_ahead(fleet.ids[v])
-            except libsumo.TraCIException as exc:
-                self._error(f"re-dispatch {fleet.ids[v]}: {exc}")
+                except libsumo.TraCIException as exc:
+                    self._error(f"park {fleet.ids[v]}: {exc}")
 
     def _park_ahead(self, vid: str) -> None:
         """A parking stop at the end of the next edge of a taxi whose only customer was
@@ -426,6 +421,8 @@ class _Run:
         leaves the network)."""
         import libsumo
 
+        if libsumo.vehicle.getLaneID(vid) == "":
+            return  # parked at a stop: SUMO idles it there
         route, k = libsumo.vehicle.getRoute(vid), max(libsumo.vehicle.getRouteIndex(vid), 0)
         edge = route[min(k + 1, len(route) - 1)]
         if edge == libsumo.vehicle.getRoadID(vid) and k + 1 >= len(route):
