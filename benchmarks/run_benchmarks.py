@@ -265,6 +265,9 @@ def bench_fleet(net, window: str, fleets=(1500, 7500), modes=("meso", "micro")) 
                 "demand_scale": round(scale, 3),
                 "requests": k["requests"],
                 "served_share": k["served_share"],
+                "complete": k["complete"],
+                "failure": k["failure"],
+                "simulated_s": k["simulated_s"],
                 "wall_s": round(res.wall_s, 1),
                 "real_time_factor": round(k["simulated_s"] / res.wall_s, 1),
             }
@@ -351,9 +354,10 @@ def print_table(result: dict) -> None:
             f"{c['batch_s_median']} s median, {c['batch_s_max']} s max |"
         )
     for f in result.get("fleet", []):
+        ended = "" if f.get("complete", True) else f", stopped after {f['simulated_s']:.0f} s"
         print(
             f"| fleet {f['fleet']} {f['mode']}, {f['window']}, {f['requests']:,} requests | "
-            f"{f['wall_s']} s wall, {f['real_time_factor']}x real time |"
+            f"{f['wall_s']} s wall, {f['real_time_factor']}x real time{ended} |"
         )
 
 
