@@ -154,6 +154,12 @@ def start_sumo(network: Network, work: Path, config: SimulationConfig, tripinfo:
         "1",
         "--device.taxi.idle-algorithm",
         "stop",
+        # taxis route on the edges' speeds (set per period), not on SUMO's measured mean speeds:
+        # no rerouting-device adaptation, which also cost a tenth of the run
+        "--routing-algorithm",
+        "astar",
+        "--device.rerouting.adaptation-interval",
+        "0",
         "--tripinfo-output",
         str(tripinfo),
         "--tripinfo-output.write-unfinished",
@@ -187,6 +193,10 @@ class _Fleet:
         self.ids = ids
         self.row = {v: i for i, v in enumerate(ids)}
         self.queue: list[list[str]] = [[] for _ in ids]
+        # a request assigned to a busy taxi, sent to SUMO once the taxi is idle: dispatching a
+        # taxi that has customers duplicates its driven route in SUMO, which makes every later
+        # dispatch of that taxi slower (a 24 h run slowed from 100x to 4x real time by 08:00)
+        self.deferred: dict[int, str] = {}
         self.free_s = np.full(len(ids), float(now))
         self.free_edge = edge.copy()
         self.free_pos = pos.copy()
@@ -223,34 +233,41 @@ class _Run:
         import libsumo
 
         rng = np.random.default_rng(self.cfg.seed)
-        served = np.flatnonzero(self.ctl.wait_edge)
+        meso = self.cfg.meso
+        ok = self.ctl.wait_edge & (self.ctl.wait_next >= 0) if meso else self.ctl.wait_edge
+        served = np.flatnonzero(ok)
         if len(served) == 0:
             raise InputError(f"{self.net.path}: no connected edge long enough for taxis")
         w = self.net.length_m[served]
         edge = rng.choice(served, size=self.cfg.fleet, p=w / w.sum())
         pos = self.net.length_m[edge] * rng.uniform(0.1, 0.9, self.cfg.fleet)
-        if self.cfg.meso:  # meso places a vehicle at the start of its first segment
+        # meso places a vehicle at the start of its first segment and never ends a stop in the
+        # segment it was inserted in: there, the taxi waits on the next edge
+        wait = self.ctl.wait_next[edge] if meso else edge
+        if meso:
             pos[:] = 0.0
         ids = [f"taxi{i}" for i in range(self.cfg.fleet)]
-        for vid, e, p in zip(ids, edge, pos):
-            eid = self.net.edge_id[e]
-            libsumo.route.add(f"route:{vid}", [eid])
+        for vid, e, p, we in zip(ids, edge, pos, wait):
+            eid, wid = self.net.edge_id[e], self.net.edge_id[we]
+            libsumo.route.add(f"route:{vid}", [eid] if we == e else [eid, wid])
             libsumo.vehicle.add(
                 vid, f"route:{vid}", typeID="taxi", depart="now", departPos=f"{p:.2f}", line="taxi"
             )
             # a parking stop the idle taxi waits at (without one, it leaves at its edge's end),
             # on the first lane it may stop on (lane 0 can be a bus lane)
-            for lane in range(libsumo.edge.getLaneNumber(eid)):
+            for lane in range(libsumo.edge.getLaneNumber(wid)):
                 try:
                     libsumo.vehicle.setStop(
-                        vid, eid, pos=float(self.net.length_m[e]), laneIndex=lane, flags=1
+                        vid, wid, pos=float(self.net.length_m[we]), laneIndex=lane, flags=1
                     )
                     break
                 except libsumo.TraCIException:
                     continue
             else:
-                self._error(f"{vid}: no lane of {eid} to wait on")
-        return _Fleet(ids, edge, pos, self.cfg.begin_s)
+                self._error(f"{vid}: no lane of {wid} to wait on")
+        return _Fleet(
+            ids, wait, np.where(wait == edge, pos, self.net.length_m[wait]), self.cfg.begin_s
+        )
 
     def add_persons(self, until_s: float) -> list[int]:
         """Persons for the requests up to ``until_s``; requests the operator cannot route (and in
@@ -313,6 +330,9 @@ class _Run:
                 fleet.queue[i] = [p for p in q if p in state]
         for vid in libsumo.vehicle.getTaxiFleet(0):
             i = fleet.row[vid]
+            if i in fleet.deferred:
+                fleet.queue[i] = [fleet.deferred[i]]
+                continue
             fleet.queue[i] = []
             fleet.free_s[i] = now
             edge = libsumo.vehicle.getRoadID(vid)
@@ -353,7 +373,11 @@ class _Run:
             for k, (ri, vi) in enumerate(zip(result.request, result.vehicle)):
                 i, v = int(rows[ri]), int(avail[vi])
                 pid = req.request_id.iat[i]
-                if self._dispatch(fleet, v, pid):
+                busy = bool(fleet.queue[v])
+                if busy or self._dispatch(fleet, v, pid):
+                    fleet.queue[v].append(pid)
+                    if busy:
+                        fleet.deferred[v] = pid
                     assigned.add(i)
                     self.status[i] = "assigned"
                     self.vehicle[i] = fleet.ids[v]
@@ -369,17 +393,32 @@ class _Run:
                 self._remove(self.req.request_id.iat[i])
 
     def _dispatch(self, fleet: _Fleet, v: int, pid: str) -> bool:
+        """Send idle taxi ``v`` to request ``pid``."""
         import libsumo
 
-        # only the new reservation: SUMO appends its stops after the taxi's current ones (naming
-        # the current customers too would rebuild every stop, which crashes libsumo in meso)
         try:
             libsumo.vehicle.dispatchTaxi(fleet.ids[v], [self.res_id[pid]] * 2)
         except libsumo.TraCIException as exc:
             self._error(f"dispatch {pid} to {fleet.ids[v]}: {exc}")
             return False
-        fleet.queue[v].append(pid)
         return True
+
+    def dispatch_deferred(self, fleet: _Fleet) -> None:
+        """Send the taxis that became idle to the request they were assigned while busy."""
+        import libsumo
+
+        if not fleet.deferred:
+            return
+        idle = set(libsumo.vehicle.getTaxiFleet(0))
+        for v, pid in list(fleet.deferred.items()):
+            if fleet.ids[v] not in idle:
+                continue
+            del fleet.deferred[v]
+            if not self._dispatch(fleet, v, pid):
+                self.status[self.row_of[pid]] = "rejected"
+                self.vehicle[self.row_of[pid]] = ""
+                fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
+                self._remove(pid)
 
     def _remove(self, pid: str) -> None:
         import libsumo
@@ -407,9 +446,13 @@ class _Run:
             self.status[i] = "late"
             v = fleet.row[self.vehicle[i]]
             self._remove(pid)
+            if fleet.deferred.get(v) == pid:  # never reached SUMO's taxi
+                del fleet.deferred[v]
+                fleet.queue[v].remove(pid)
+                continue
             # SUMO drops the cancelled stops and keeps the taxi's other customers
             fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
-            if not fleet.queue[v] and not self.cfg.meso:
+            if fleet.queue[v] in ([], [fleet.deferred.get(v)]) and not self.cfg.meso:
                 try:
                     self._park_ahead(fleet.ids[v])
                 except libsumo.TraCIException as exc:
@@ -596,6 +639,7 @@ def simulate(
                 run.batch(fleet, t, new)
                 new = run.add_persons(t + batch_s)
                 next_batch += batch_s
+            run.dispatch_deferred(fleet)
             if t >= next_rebalance:
                 run.rebalance(fleet, t)
                 next_rebalance += config.operator.rebalance_s

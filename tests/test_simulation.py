@@ -119,10 +119,25 @@ def test_rebalancing_moves_idle_taxis(setup, tmp_path, meso):
     )
 
 
+def test_run_from_midnight_serves_like_the_same_run_later(setup, tmp_path):
+    # SUMO's time 0 once left the meso taxis parked where they were inserted
+    net, requests, routes = setup
+    later = _run(setup, tmp_path, "later", meso=True, fleet=60).kpis
+    shifted = requests.assign(request_time_s=requests.request_time_s - BEGIN)
+    config = SimulationConfig(fleet=60, begin_s=0, end_s=END - BEGIN, meso=True)
+    midnight = simulate(net, shifted, routes, config, out_dir=tmp_path / "midnight")
+    assert midnight.kpis["served"] >= 0.9 * later["served"]
+    sent = midnight.requests.vehicle[midnight.requests.vehicle != ""].unique()
+    assert (midnight.vehicles.set_index("vehicle").driven_m[sent] > 0).all()
+
+
 def test_slower_network_serves_fewer_requests(setup, tmp_path):
     net = setup[0]
-    free = _run(setup, tmp_path, "free", meso=True).kpis
-    slow = _run(setup, tmp_path, "slow", meso=True, traveltimes=_uniform(net, 2.5, tmp_path)).kpis
+    # a fleet that is not saturated on free flow, so that waiting times reflect driving times
+    free = _run(setup, tmp_path, "free", meso=True, fleet=60).kpis
+    slow = _run(
+        setup, tmp_path, "slow", meso=True, fleet=60, traveltimes=_uniform(net, 2.5, tmp_path)
+    ).kpis
     assert slow["served"] < free["served"]
     assert slow["waiting_s"]["median"] > free["waiting_s"]["median"]
 
