@@ -241,8 +241,8 @@ class _Run:
         w = self.net.length_m[served]
         edge = rng.choice(served, size=self.cfg.fleet, p=w / w.sum())
         pos = self.net.length_m[edge] * rng.uniform(0.1, 0.9, self.cfg.fleet)
-        # meso places a vehicle at the start of its first segment and never ends a stop in the
-        # segment it was inserted in: there, the taxi waits on the next edge
+        # meso places a vehicle at the start of its first segment; a taxi whose first stop is on
+        # that edge in a run beginning at time 0 never leaves it: it waits on the next edge
         wait = self.ctl.wait_next[edge] if meso else edge
         if meso:
             pos[:] = 0.0
