@@ -13,7 +13,7 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 
 Usage: ``python benchmarks/run_benchmarks.py [--sections match,route,fit,day,controller,fleet]
 [--day-folds 0,5] [--fleet-window 08:00-09:00]``; sections not run keep their last result in the
-JSON file.
+JSON file, and fleet rows of another mode, size or window stay too.
 """
 
 from __future__ import annotations
@@ -297,12 +297,17 @@ def main() -> None:
         result["controller"] = [bench_controller(net, f) for f in (1.0, 2.0)]
         print("controller", result["controller"], flush=True)
     if "fleet" in sections:
-        result["fleet"] = bench_fleet(
+        rows = bench_fleet(
             net,
             args.fleet_window,
             tuple(int(v) for v in args.fleet_sizes.split(",")),
             tuple(args.fleet_modes.split(",")),
         )
+        # a run replaces the row of the same mode, fleet and window; other rows stay
+        key = lambda r: (r["mode"], r["fleet"], r["window"])  # noqa: E731
+        kept = {key(r): r for r in result.get("fleet", [])}
+        kept.update({key(r): r for r in rows})
+        result["fleet"] = sorted(kept.values(), key=key)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         calibration = {"match", "route", "fit", "day"} & set(sections)

@@ -443,13 +443,20 @@ class _Run:
                 continue  # already delivered and gone
             if riding:
                 continue
-            self.status[i] = "late"
             v = fleet.row[self.vehicle[i]]
-            self._remove(pid)
             if fleet.deferred.get(v) == pid:  # never reached SUMO's taxi
                 del fleet.deferred[v]
                 fleet.queue[v].remove(pid)
+                self.status[i] = "late"
+                self._remove(pid)
                 continue
+            if fleet.gone[v] or not self._exists(fleet.ids[v]):
+                # removing a person whose taxi left the network crashes libsumo: it stays
+                fleet.gone[v] = True
+                self.status[i] = "stranded"
+                continue
+            self.status[i] = "late"
+            self._remove(pid)
             # SUMO drops the cancelled stops and keeps the taxi's other customers
             fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
             if fleet.queue[v] in ([], [fleet.deferred.get(v)]) and not self.cfg.meso:
@@ -457,6 +464,16 @@ class _Run:
                     self._park_ahead(fleet.ids[v])
                 except libsumo.TraCIException as exc:
                     self._error(f"park {fleet.ids[v]}: {exc}")
+
+    @staticmethod
+    def _exists(vid: str) -> bool:
+        import libsumo
+
+        try:
+            libsumo.vehicle.getRoadID(vid)
+        except libsumo.TraCIException:
+            return False
+        return True
 
     def _park_ahead(self, vid: str) -> None:
         """A parking stop at the end of the next edge of a taxi whose only customer was
@@ -813,6 +830,7 @@ def summarise(run: _Run, tripinfo: Path, statistics: Path, sim_end, complete, fa
         "on_board_at_end": int(counts["on_board_at_end"]),
         "assigned_at_end": int(counts["assigned_at_end"]),
         "lost_in_sumo": int(counts["lost_in_sumo"]),
+        "stranded": int(counts["stranded"]),
         "profit_usd": round(
             profit(cfg.operator, served, occupied.sum(), driven.sum(), cfg.fleet, days), 4
         ),
