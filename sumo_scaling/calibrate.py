@@ -139,21 +139,28 @@ def _init_worker(
     _WORKER.update(free=free_s, upper=upper, cells=cells, length=length_m)
 
 
-def _fit_job(job: tuple) -> tuple[tuple, np.ndarray, np.ndarray, float]:
-    tag, method, solver, rsm, a, t_s, key = job
-    fit = fit_period(
-        method,
-        a,
-        t_s,
-        key,
-        _WORKER["free"],
-        _WORKER["upper"],
-        _WORKER["cells"],
-        solver,
-        rsm,
-        _WORKER["length"],
-    )
-    return tag, fit.factor, fit.observed, fit.strength
+def _fit_job(job: tuple) -> list[tuple[tuple, np.ndarray, np.ndarray, float]]:
+    """The fits of one job's methods on its trips; RSM reuses SSM's fit when it chooses λ = 0."""
+    tags, methods, solvers, rsm, a, t_s, key = job
+    out, ssm = [], None
+    for tag, method, solver in zip(tags, methods, solvers):
+        fit = fit_period(
+            method,
+            a,
+            t_s,
+            key,
+            _WORKER["free"],
+            _WORKER["upper"],
+            _WORKER["cells"],
+            solver,
+            rsm,
+            _WORKER["length"],
+            ssm=ssm,
+        )
+        if method == "ssm":
+            ssm = fit
+        out.append((tag, fit.factor, fit.observed, fit.strength))
+    return out
 
 
 def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
@@ -165,10 +172,10 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
     out = {}
     if n_workers <= 1:
         for job in jobs:
-            tag, *res = _fit_job(job)
-            out[tag] = res
+            for tag, *res in _fit_job(job):
+                out[tag] = res
             if bar is not None:
-                bar.update(1)
+                bar.update(len(job[0]))
     else:
         ctx = mp.get_context("fork")
         with ProcessPoolExecutor(
@@ -177,10 +184,11 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
             initializer=_init_worker,
             initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"], _WORKER["length"]),
         ) as ex:
-            for tag, *res in ex.map(_fit_job, jobs, chunksize=1):
-                out[tag] = res
+            for job, results in zip(jobs, ex.map(_fit_job, jobs, chunksize=1)):
+                for tag, *res in results:
+                    out[tag] = res
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(len(job[0]))
     if bar is not None:
         bar.close()
     return out
@@ -248,26 +256,35 @@ def _fit_all(
     length_m: np.ndarray,
     progress: bool,
 ) -> dict:
-    """Every (method, period, fold) fit, fold -1 on all trips of the period; largest first."""
+    """Every (method, period, fold) fit, fold -1 on all trips of the period; largest first.
+
+    SSM and RSM of the same trips share a job when SSM uses Clarabel: RSM's fit with λ = 0 is
+    then SSM's (the same problem and solver), which dense periods usually choose.
+    """
+    solver = {m: config.solvers.get(m, DEFAULT_SOLVER[m]) for m in config.methods}
+    groups = [(m,) for m in config.methods]
+    if {"ssm", "rsm"} <= set(config.methods) and solver["ssm"] == "clarabel":
+        groups = [g for g in groups if g[0] not in ("ssm", "rsm")] + [("ssm", "rsm")]
     jobs = []
-    for method in config.methods:
-        solver = config.solvers.get(method, DEFAULT_SOLVER[method])
+    for group in groups:
         for p, rows in enumerate(rows_of):
             subsets = [(-1, rows)] + [(f, rows[folds[rows] != f]) for f in range(config.folds)]
             for f, train in subsets:
                 if len(train) and (f < 0 or len(train) < len(rows)):
                     jobs.append(
                         (
-                            (method, p, f),
-                            method,
-                            solver,
+                            tuple((m, p, f) for m in group),
+                            group,
+                            tuple(solver[m] for m in group),
                             config.rsm_options(),
                             a[train],
                             dur[train],
                             od_key[train],
                         )
                     )
-    jobs.sort(key=lambda job: (-job[4].nnz, job[0]))
+    # longest first (relative cost per method from the fit benchmark), for an even load
+    cost = {"mfm": 0.01, "asm": 0.3, "ssm": 1.0, "rsm": 2.5}
+    jobs.sort(key=lambda job: (-job[4].nnz * sum(cost[m] for m in job[1]), job[0]))
     _WORKER.update(free=free, upper=upper, cells=edge_cells, length=length_m)
     n_workers = min(config.jobs or os.cpu_count() or 1, max(1, len(jobs)))
     return _run_jobs(jobs, n_workers, progress)

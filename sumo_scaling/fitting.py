@@ -281,18 +281,22 @@ def fit_period(
     solver: str | None = None,
     rsm: RsmOptions = RsmOptions(),
     length_m: np.ndarray | None = None,
+    ssm: Fit | None = None,
 ) -> Fit:
-    """Fit one period from its trips: average by origin-destination, fit ``method``, fill."""
+    """Fit one period from its trips: average by origin-destination, fit ``method``, fill.
+
+    ``ssm``: SSM's fit of the same trips with Clarabel, which is RSM's when RSM chooses λ = 0.
+    """
+    if method != "rsm":
+        a_avg, t_avg = average_by_key(a, t_s, od_key)
+        return fill(fit_edges(method, a_avg, t_avg, free_time_s, upper, solver), edge_cells, upper)
+    strength = rsm.fixed_strength
+    if strength is None:
+        strength = choose_strength(a, t_s, od_key, free_time_s, upper, edge_cells, rsm, length_m)
+    if strength <= 0 and ssm is not None:
+        return Fit(ssm.factor, ssm.observed, 0.0)
     a_avg, t_avg = average_by_key(a, t_s, od_key)
-    if method == "rsm":
-        strength = rsm.fixed_strength
-        if strength is None:
-            strength = choose_strength(
-                a, t_s, od_key, free_time_s, upper, edge_cells, rsm, length_m
-            )
-        fit = fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, rsm.kappa, length_m)
-    else:
-        fit = fit_edges(method, a_avg, t_avg, free_time_s, upper, solver)
+    fit = fit_rsm(a_avg, t_avg, free_time_s, upper, edge_cells, strength, rsm.kappa, length_m)
     return fill(fit, edge_cells, upper)
 
 

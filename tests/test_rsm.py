@@ -116,3 +116,19 @@ def test_strength_grows_and_speeds_approach_cell_means_when_data_are_scarce(big_
         return np.mean(np.abs(pace[ok] - means[cell_of[ok]]))
 
     assert spread_within_cells(max(chosen[15])) < 0.2 * spread_within_cells(0.0)
+
+
+def test_rsm_beside_ssm_equals_rsm_alone(grid_net, tmp_path):
+    # beside SSM, RSM takes SSM's fit when it chooses λ = 0: that must change nothing
+    net = load_network(grid_net)
+    true = np.random.default_rng(7).uniform(1.0, 3.0, net.n_edges)
+    trips, _ = make_trips(grid_net, true, 900, seed=1, noise_sd=0.0)
+    path = tmp_path / "trips.csv"
+    trips.to_csv(path, index=False)
+    both = calibrate(net, path, CalibrationConfig(methods=("ssm", "rsm"), folds=2, jobs=2))
+    alone = calibrate(net, path, CalibrationConfig(methods=("rsm",), folds=2, jobs=1))
+    assert both.summary["methods"]["rsm"]["strength"]["in_sample_per_period"] == [0.0]
+    np.testing.assert_array_equal(both.factors["rsm"], alone.factors["rsm"])
+    np.testing.assert_array_equal(both.factors["rsm"], both.factors["ssm"])
+    for key in ("in_sample", "held_out"):
+        assert both.summary["methods"]["rsm"][key] == alone.summary["methods"]["rsm"][key]
