@@ -125,9 +125,11 @@ def bench_fit(net, day_file) -> list[dict]:
         ("asm", "cvxpy", None),
         ("rsm", "clarabel", fixed),
         ("rsm", "clarabel", RsmOptions()),
+        ("rsm", "beside ssm", RsmOptions()),
     )
     rows = []
     for n in (100, 300, 1000, 3000, len(busiest)):
+        ssm = None
         for method, solver, rsm in cases:
             if solver == "lsq" and n > 300 or solver == "cvxpy" and n > 3000:
                 continue
@@ -140,17 +142,22 @@ def bench_fit(net, day_file) -> list[dict]:
                 free,
                 upper,
                 cells,
-                solver,
+                solver if solver != "beside ssm" else None,
                 rsm or RsmOptions(),
+                net.length_m,
+                # a calibration fitting SSM too hands its fit to RSM: RSM's extra time
+                ssm=ssm if solver == "beside ssm" else None,
             )
             dt = time.perf_counter() - c
+            if (method, solver) == ("ssm", "clarabel"):
+                ssm = fit
             a, t = average_by_key(a_all[:n], t_all[:n], key[:n])
             r = a @ (fit.factor * free) - t
-            label = (
-                solver
-                if method != "rsm"
-                else ("clarabel, λ=30" if rsm.fixed_strength else "clarabel, λ by inner CV")
-            )
+            label = solver
+            if method == "rsm" and solver == "clarabel":
+                label = "clarabel, λ=30" if rsm.fixed_strength else "clarabel, λ by inner CV"
+            elif solver == "beside ssm":
+                label = "clarabel, λ by inner CV, beside SSM (extra time)"
             rows.append(
                 {
                     "trips": n,
