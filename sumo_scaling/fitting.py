@@ -153,17 +153,15 @@ def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float) -> 
     n_cells = e.shape[1]
     dd = sp.diags(d)
     w2 = w_cell**2
-    # ½ zᵀ p z for z = (x, h, η, r): the upper triangle of the Hessian of the objective
-    hess = sp.bmat(
+    # ½ zᵀ p z for z = (x, h, η, r), upper triangle: the penalties' Hessian, then ||r||²
+    penalty = sp.bmat(
         [
-            [dd @ dd, -(dd @ e), None, None],
-            [None, e.T @ e + kappa * sp.diags(w2), -kappa * sp.csc_matrix(w2[:, None]), None],
-            [None, None, sp.csc_matrix([[kappa * w2.sum()]]), None],
-            [None, None, None, sp.identity(n) / strength],
-        ],
-        format="csc",
+            [dd @ dd, -(dd @ e), None],
+            [None, e.T @ e + kappa * sp.diags(w2), -kappa * sp.csc_matrix(w2[:, None])],
+            [None, None, sp.csc_matrix([[kappa * w2.sum()]])],
+        ]
     )
-    p = sp.triu(2.0 * strength * hess, format="csc")
+    p = sp.triu(sp.block_diag([2.0 * strength * penalty, 2.0 * sp.identity(n)]), format="csc")
     eye_k = sp.identity(k, format="csc")
     a = sp.vstack(
         [
