@@ -131,6 +131,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         meso=not args.micro,
         operator=OperatorParams(),
         cell_m=args.cell_m,
+        zones=args.zones or "",
     ).validated()
     if args.speed_correction != "auto":
         try:
@@ -243,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pool(p, "fold days onto one by time of day, as in calibration")
     p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
     p.add_argument("--cell-m", type=float, default=1000.0, help="rebalancing region size")
+    p.add_argument("--zones", help="GeoJSON of rebalancing zones, one per Feature (default: cells)")
     p.add_argument(
         "--speed-correction",
         default="auto",

@@ -8,6 +8,7 @@ the origin in time; the batch's assignment maximises the operator's profit.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +18,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .network import Network
 from .routing import closing_arcs
+from .trips import inside_rings
 
 #: Shortest edge a taxi waits on: room for a pickup and a drop-off stop more than a vehicle apart.
 MIN_WAIT_EDGE_M = 20.0
@@ -72,6 +74,10 @@ class FleetController:
         Operator parameters.
     cell_m
         Side of the rebalancing regions (the calibration's grid cells).
+    zones
+        Rebalancing regions given as polygons instead (rings in lon/lat per zone, see
+        :func:`sumo_scaling.trips.load_zones`); an edge belongs to the first zone containing its
+        centre, and taxis outside every zone are not rebalanced.
     max_candidates
         Vehicles considered per request: those that can reach it first (0: all in time).
     """
@@ -82,6 +88,7 @@ class FleetController:
         params: OperatorParams = OperatorParams(),
         cell_m: float = 1000.0,
         max_candidates: int = 30,
+        zones: Sequence[Sequence[np.ndarray]] | None = None,
     ):
         self.network = network
         self.params = params
@@ -101,10 +108,13 @@ class FleetController:
         self.wait_edge = self.served_edge & (network.length_m >= MIN_WAIT_EDGE_M)
         self.wait_next = self._wait_successors()
         self.set_traveltimes(network.free_flow_time_s)
-        ij = np.floor(network.centroid_xy / cell_m).astype(np.int64)
-        cells, region = np.unique(ij, axis=0, return_inverse=True)
-        self.region_of_edge = region.ravel()
-        self.region_xy = (cells + 0.5) * cell_m
+        if zones is None:
+            ij = np.floor(network.centroid_xy / cell_m).astype(np.int64)
+            cells, region = np.unique(ij, axis=0, return_inverse=True)
+            self.region_of_edge = region.ravel()
+            self.region_xy = (cells + 0.5) * cell_m
+        else:
+            self.region_of_edge, self.region_xy = _zone_regions(network, zones)
         self.region_target = self._region_targets()
 
     def _wait_successors(self) -> np.ndarray:
@@ -115,9 +125,9 @@ class FleetController:
         return nxt
 
     def _region_targets(self) -> np.ndarray:
-        """Per region (grid cell), the edge nearest its centre that a rebalanced taxi is sent to
-        (a waiting edge followed by another; -1 if the region has none)."""
-        served = np.flatnonzero(self.wait_edge & (self.wait_next >= 0))
+        """Per region, the edge nearest its centre that a rebalanced taxi is sent to (a waiting
+        edge followed by another; -1 if the region has none)."""
+        served = np.flatnonzero(self.wait_edge & (self.wait_next >= 0) & (self.region_of_edge >= 0))
         target = np.full(len(self.region_xy), -1, np.int64)
         d = np.hypot(
             *(self.network.centroid_xy[served] - self.region_xy[self.region_of_edge[served]]).T
@@ -285,8 +295,8 @@ class FleetController:
         if len(idle_edge) == 0 or len(regions) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         reg = self.region_of_edge[idle_edge]
-        share = len(idle_edge) // len(regions)
-        count = np.bincount(reg, minlength=len(targets))
+        share = int((reg >= 0).sum()) // len(regions)
+        count = np.bincount(reg[reg >= 0], minlength=len(targets))
         surplus = []
         for g in np.flatnonzero(count > share):
             members = np.flatnonzero(reg == g)
@@ -300,3 +310,17 @@ class FleetController:
         d = np.hypot(*(xy[:, None, :] - self.region_xy[slots][None, :, :]).transpose(2, 0, 1))
         rows, cols = linear_sum_assignment(d)
         return movers[rows], targets[slots[cols]]
+
+
+def _zone_regions(
+    network: Network, zones: Sequence[Sequence[np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Zone of each edge by its centre (-1: in none) and each zone's centre (mean of its edges')."""
+    lon, lat = network.xy_to_lonlat(*network.centroid_xy.T)
+    region = np.full(network.n_edges, -1, np.int64)
+    for z, rings in enumerate(zones):
+        region[(region < 0) & inside_rings(rings, lon, lat)] = z
+    xy = np.full((len(zones), 2), np.nan)
+    for z in np.unique(region[region >= 0]):
+        xy[z] = network.centroid_xy[region == z].mean(axis=0)
+    return region, xy

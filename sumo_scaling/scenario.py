@@ -84,6 +84,7 @@ def _sweep_spec(path: Path, sec: dict, config: CalibrationConfig) -> SweepSpec:
             meso=bool(sec.pop("meso", True)),
             operator=OperatorParams(**op),
             cell_m=float(sec.pop("cell_m", config.cell_m)),
+            zones=str((path.parent / sec.pop("zones")).resolve()) if "zones" in sec else "",
             speed_correction=1.0 if correct else float(correction),
             **sec,
         ).validated()

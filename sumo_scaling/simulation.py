@@ -27,6 +27,7 @@ from .controller import FleetController, OperatorParams
 from .errors import InputError, write_text_atomic
 from .network import Network, sumo_binary
 from .periods import DAY_S
+from .trips import load_zones
 from .weights import traveltime_matrix, write_table
 
 PHANTOM = "rebalance:"
@@ -43,6 +44,7 @@ class SimulationConfig:
     meso: bool = False
     operator: OperatorParams = OperatorParams()
     cell_m: float = 1000.0
+    zones: str = ""  # GeoJSON of rebalancing zones; "" = grid cells of cell_m
     pickup_duration_s: float = 0.0
     dropoff_duration_s: float = 0.0
     speed_correction: float = 1.0
@@ -60,6 +62,8 @@ class SimulationConfig:
             raise InputError("speed_correction and cell_m must be positive")
         if self.max_open_per_vehicle < 1:
             raise InputError("max_open_per_vehicle must be at least 1")
+        if self.zones:
+            load_zones(self.zones)  # a clear error now rather than once SUMO runs
         return self
 
 
@@ -212,7 +216,8 @@ class _Run:
         self.route = route_matrix
         self.cfg = config
         self.tt = traveltimes
-        self.ctl = FleetController(network, config.operator, config.cell_m)
+        zones = load_zones(config.zones) if config.zones else None
+        self.ctl = FleetController(network, config.operator, config.cell_m, zones=zones)
         n = len(requests)
         self.status = np.array(["pending"] * n, dtype=object)
         self.vehicle = np.array([""] * n, dtype=object)

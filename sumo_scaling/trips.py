@@ -63,35 +63,47 @@ class TripFilter:
     area_margin_m: float = 500.0
 
 
-def load_boundary(path: str | Path) -> list[np.ndarray]:
-    """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON file."""
-    path = require_file(path, "boundary file")
+def _geojson(path: str | Path, what: str) -> tuple[Path, Mapping]:
+    path = require_file(path, what)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        return path, json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path} is not valid GeoJSON: {exc}") from None
-    rings: list[np.ndarray] = []
 
-    def visit(obj: Mapping) -> None:
-        kind = obj.get("type")
-        if kind == "FeatureCollection":
-            for f in obj.get("features", []):
-                visit(f)
-        elif kind == "Feature":
-            visit(obj.get("geometry") or {})
-        elif kind == "GeometryCollection":
-            for g in obj.get("geometries", []):
-                visit(g)
-        elif kind == "Polygon":
-            rings.extend(np.asarray(r, float)[:, :2] for r in obj["coordinates"])
-        elif kind == "MultiPolygon":
-            for poly in obj["coordinates"]:
-                rings.extend(np.asarray(r, float)[:, :2] for r in poly)
 
-    visit(doc)
+def _rings(obj: Mapping) -> list[np.ndarray]:
+    """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON object."""
+    kind = obj.get("type")
+    if kind == "FeatureCollection":
+        return [r for f in obj.get("features", []) for r in _rings(f)]
+    if kind == "Feature":
+        return _rings(obj.get("geometry") or {})
+    if kind == "GeometryCollection":
+        return [r for g in obj.get("geometries", []) for r in _rings(g)]
+    if kind == "Polygon":
+        return [np.asarray(r, float)[:, :2] for r in obj["coordinates"]]
+    if kind == "MultiPolygon":
+        return [np.asarray(r, float)[:, :2] for poly in obj["coordinates"] for r in poly]
+    return []
+
+
+def load_boundary(path: str | Path) -> list[np.ndarray]:
+    """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON file."""
+    path, doc = _geojson(path, "boundary file")
+    rings = _rings(doc)
     if not rings:
         raise InputError(f"{path} holds no Polygon or MultiPolygon")
     return rings
+
+
+def load_zones(path: str | Path) -> list[list[np.ndarray]]:
+    """One list of rings per zone: each Feature (with a polygon) of a GeoJSON file is a zone."""
+    path, doc = _geojson(path, "zones file")
+    features = doc.get("features", [doc]) if doc.get("type") == "FeatureCollection" else [doc]
+    zones = [z for z in (_rings(f) for f in features) if z]
+    if not zones:
+        raise InputError(f"{path} holds no Polygon or MultiPolygon")
+    return zones
 
 
 def inside_rings(rings: Sequence[np.ndarray], lon: np.ndarray, lat: np.ndarray) -> np.ndarray:

@@ -186,6 +186,56 @@ def test_controller_takes_the_nearer_vehicle_and_respects_the_deadline(setup):
     assert len(none.vehicle) == 0
 
 
+def _two_zones(net, path):
+    """West and east halves of the network's area, as a GeoJSON FeatureCollection."""
+    lon, lat = net.xy_to_lonlat(*net.centroid_xy.T)
+    s = np.sort(lon)
+    mid = float(s[len(s) // 2 - 1] + s[len(s) // 2]) / 2  # between two edges' centres
+    lo, hi, la, lb = lon.min() - 0.01, lon.max() + 0.01, lat.min() - 0.01, lat.max() + 0.01
+
+    def box(x0, x1):
+        ring = [[x0, la], [x1, la], [x1, lb], [x0, lb], [x0, la]]
+        return {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring]}}
+
+    doc = {"type": "FeatureCollection", "features": [box(lo, mid), box(mid, hi)]}
+    path.write_text(json.dumps(doc))
+    return path, lon < mid
+
+
+def test_rebalancing_over_zone_polygons(setup, tmp_path):
+    from sumo_scaling.trips import load_zones
+
+    net = setup[0]
+    path, west = _two_zones(net, tmp_path / "zones.geojson")
+    ctl = FleetController(net, zones=load_zones(path))
+    assert set(np.unique(ctl.region_of_edge)) == {0, 1}
+    assert (ctl.region_of_edge == np.where(west, 0, 1)).all()
+    # ten idle taxis all in the west: five stay, five go to the east zone's target
+    idle = np.flatnonzero(ctl.wait_edge & west)[:10]
+    movers, targets = ctl.rebalance(idle)
+    assert len(movers) == 5 and (targets == ctl.region_target[1]).all()
+    assert not west[ctl.region_target[1]]
+    res = _run(
+        setup,
+        tmp_path,
+        "zones",
+        meso=True,
+        fleet=40,
+        zones=str(path),
+        operator=OperatorParams(rebalance_s=300.0),
+    )
+    assert res.kpis["complete"] and res.kpis["rebalancing_moves"] > 0
+
+
+def test_bad_zones_file_is_one_line_error(setup, tmp_path):
+    from sumo_scaling.errors import InputError
+
+    bad = tmp_path / "zones.geojson"
+    bad.write_text('{"type": "FeatureCollection", "features": []}')
+    with pytest.raises(InputError, match="zones.geojson holds no Polygon"):
+        SimulationConfig(zones=str(bad)).validated()
+
+
 def test_bad_fleet_is_one_line_error(midtown_net, root, tmp_path, capsys):
     from sumo_scaling.cli import main
 
