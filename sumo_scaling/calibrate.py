@@ -13,6 +13,7 @@ import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -168,27 +169,24 @@ def _run_jobs(jobs: list[tuple], n_workers: int, progress: bool) -> dict:
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(jobs), desc="fit", unit=" fits", leave=False)
+        n_fits = sum(len(job[0]) for job in jobs)
+        bar = tqdm(total=n_fits, desc="fit", unit=" fits", leave=False)
+    pool = nullcontext()
+    if n_workers > 1:
+        pool = ProcessPoolExecutor(
+            n_workers,
+            mp_context=mp.get_context("fork"),
+            initializer=_init_worker,
+            initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"], _WORKER["length"]),
+        )
     out = {}
-    if n_workers <= 1:
-        for job in jobs:
-            for tag, *res in _fit_job(job):
+    with pool as ex:
+        fits = map(_fit_job, jobs) if ex is None else ex.map(_fit_job, jobs, chunksize=1)
+        for job, results in zip(jobs, fits):
+            for tag, *res in results:
                 out[tag] = res
             if bar is not None:
                 bar.update(len(job[0]))
-    else:
-        ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(
-            n_workers,
-            mp_context=ctx,
-            initializer=_init_worker,
-            initargs=(_WORKER["free"], _WORKER["upper"], _WORKER["cells"], _WORKER["length"]),
-        ) as ex:
-            for job, results in zip(jobs, ex.map(_fit_job, jobs, chunksize=1)):
-                for tag, *res in results:
-                    out[tag] = res
-                if bar is not None:
-                    bar.update(len(job[0]))
     if bar is not None:
         bar.close()
     return out
