@@ -422,8 +422,12 @@ class _Run:
             if not self._dispatch(fleet, v, pid):
                 self.status[self.row_of[pid]] = "rejected"
                 self.vehicle[self.row_of[pid]] = ""
-                fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
-                self._remove(pid)
+                self._unassign(fleet, v, pid)
+
+    def _unassign(self, fleet: _Fleet, v: int, pid: str) -> None:
+        """Take ``pid`` off taxi ``v``'s plan and out of SUMO."""
+        fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
+        self._remove(pid)
 
     def _remove(self, pid: str) -> None:
         import libsumo
@@ -451,9 +455,8 @@ class _Run:
             v = fleet.row[self.vehicle[i]]
             if fleet.deferred.get(v) == pid:  # never reached SUMO's taxi
                 del fleet.deferred[v]
-                fleet.queue[v].remove(pid)
                 self.status[i] = "late"
-                self._remove(pid)
+                self._unassign(fleet, v, pid)
                 continue
             if fleet.gone[v] or not self._exists(fleet.ids[v]):
                 # removing a person whose taxi left the network crashes libsumo: it stays
@@ -461,9 +464,9 @@ class _Run:
                 self.status[i] = "stranded"
                 continue
             self.status[i] = "late"
-            self._remove(pid)
             # SUMO drops the cancelled stops and keeps the taxi's other customers
-            fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
+            self._unassign(fleet, v, pid)
+            # no customer left in SUMO (at most a deferred request): park it in micro
             if fleet.queue[v] in ([], [fleet.deferred.get(v)]) and not self.cfg.meso:
                 try:
                     self._park_ahead(fleet.ids[v])
@@ -557,8 +560,7 @@ class _Run:
                 self.counts["rebalancing_moves"] += 1
             except (libsumo.TraCIException, KeyError) as exc:
                 self._error(f"rebalance {vid}: {exc}")
-                fleet.queue[v] = [p for p in fleet.queue[v] if p != pid]
-                self._remove(pid)
+                self._unassign(fleet, v, pid)
         self.phantom_pending = []
 
     def track_phantoms(self, fleet: _Fleet) -> None:
