@@ -63,12 +63,22 @@ class TripFilter:
     area_margin_m: float = 500.0
 
 
-def _geojson(path: str | Path, what: str) -> tuple[Path, Mapping]:
+def _geojson_polygons(path: str | Path, what: str) -> tuple[Path, list[list[np.ndarray]]]:
+    """The rings of each top-level feature (or of the whole document) of a GeoJSON file."""
     path = require_file(path, what)
     try:
-        return path, json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path} is not valid GeoJSON: {exc}") from None
+    try:
+        is_collection = doc.get("type") == "FeatureCollection"
+        parts = [_rings(f) for f in (doc.get("features", []) if is_collection else [doc])]
+    except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:
+        missing = "missing " if isinstance(exc, KeyError) else ""
+        raise InputError(f"{path}: malformed GeoJSON polygon ({missing}{exc})") from None
+    if not any(parts):
+        raise InputError(f"{path} holds no Polygon or MultiPolygon")
+    return path, parts
 
 
 def _rings(obj: Mapping) -> list[np.ndarray]:
@@ -81,29 +91,29 @@ def _rings(obj: Mapping) -> list[np.ndarray]:
     if kind == "GeometryCollection":
         return [r for g in obj.get("geometries", []) for r in _rings(g)]
     if kind == "Polygon":
-        return [np.asarray(r, float)[:, :2] for r in obj["coordinates"]]
+        return [_ring(r) for r in obj["coordinates"]]
     if kind == "MultiPolygon":
-        return [np.asarray(r, float)[:, :2] for poly in obj["coordinates"] for r in poly]
+        return [_ring(r) for poly in obj["coordinates"] for r in poly]
     return []
+
+
+def _ring(coordinates) -> np.ndarray:
+    ring = np.asarray(coordinates, float)
+    if ring.ndim != 2 or ring.shape[1] < 2:
+        raise ValueError(f"a ring must be a list of [lon, lat] positions, got shape {ring.shape}")
+    return ring[:, :2]
 
 
 def load_boundary(path: str | Path) -> list[np.ndarray]:
     """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON file."""
-    path, doc = _geojson(path, "boundary file")
-    rings = _rings(doc)
-    if not rings:
-        raise InputError(f"{path} holds no Polygon or MultiPolygon")
-    return rings
+    _, parts = _geojson_polygons(path, "boundary file")
+    return [r for rings in parts for r in rings]
 
 
 def load_zones(path: str | Path) -> list[list[np.ndarray]]:
     """One list of rings per zone: each Feature (with a polygon) of a GeoJSON file is a zone."""
-    path, doc = _geojson(path, "zones file")
-    features = doc.get("features", [doc]) if doc.get("type") == "FeatureCollection" else [doc]
-    zones = [z for z in (_rings(f) for f in features) if z]
-    if not zones:
-        raise InputError(f"{path} holds no Polygon or MultiPolygon")
-    return zones
+    _, parts = _geojson_polygons(path, "zones file")
+    return [rings for rings in parts if rings]
 
 
 def inside_rings(rings: Sequence[np.ndarray], lon: np.ndarray, lat: np.ndarray) -> np.ndarray:

@@ -227,12 +227,23 @@ def test_rebalancing_over_zone_polygons(setup, tmp_path):
     assert res.kpis["complete"] and res.kpis["rebalancing_moves"] > 0
 
 
-def test_bad_zones_file_is_one_line_error(setup, tmp_path):
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('{"type": "FeatureCollection", "features": []}', "zones.geojson holds no Polygon"),
+        ("[]", "zones.geojson: malformed GeoJSON polygon"),
+        ('{"type": "Polygon"}', r"malformed GeoJSON polygon \(missing 'coordinates'\)"),
+        ('{"type": "Polygon", "coordinates": [[[1, 2], [3]]]}', "malformed GeoJSON polygon"),
+        ('{"type": "Polygon", "coordinates": [[1, 2, 3]]}', "a ring must be a list of"),
+        ("{not json", "zones.geojson is not valid GeoJSON"),
+    ],
+)
+def test_bad_zones_file_is_one_line_error(tmp_path, text, message):
     from sumo_scaling.errors import InputError
 
     bad = tmp_path / "zones.geojson"
-    bad.write_text('{"type": "FeatureCollection", "features": []}')
-    with pytest.raises(InputError, match="zones.geojson holds no Polygon"):
+    bad.write_text(text)
+    with pytest.raises(InputError, match=message):
         SimulationConfig(zones=str(bad)).validated()
 
 

@@ -146,3 +146,12 @@ def test_bad_files_give_clear_errors(good, tmp_path):
         read_trips(wrong, net)
     with pytest.raises(InputError, match="unknown trip field"):
         read_trips(wrong, net, columns={"fare": "x"})
+
+
+def test_malformed_boundary_is_one_clear_error(tmp_path):
+    from sumo_scaling.trips import load_boundary
+
+    bad = tmp_path / "b.geojson"
+    bad.write_text('{"type": "Feature", "geometry": {"type": "MultiPolygon"}}')
+    with pytest.raises(InputError, match=r"b.geojson: malformed GeoJSON polygon \(missing"):
+        load_boundary(bad)
