@@ -109,7 +109,9 @@ def _solve_ssm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     return _cvxpy_solve(m, t, lo, hi, loss="squares")
 
 
-def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+def _clarabel_bounded_lsq(
+    m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float | None = None
+):
     """min ||r||^2 with r = m x - t, lo <= x <= hi, as a Clarabel QP in (x, r)."""
     n, k = m.shape
     p = sp.block_diag([sp.csc_matrix((k, k)), 2.0 * sp.identity(n)], format="csc")
@@ -122,11 +124,15 @@ def _clarabel_bounded_lsq(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: n
         ],
         format="csc",
     )
-    return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "ssm")[:k]
+    return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "ssm", tol)[:k]
 
 
-def _clarabel(p, a, b, n_equal: int, n_nonneg: int, what: str) -> np.ndarray:
-    """Solve min ½ zᵀpz s.t. a z + s = b, s in (zero cone of n_equal) x (n_nonneg orthant)."""
+def _clarabel(p, a, b, n_equal: int, n_nonneg: int, what: str, tol: float | None = None):
+    """Solve min ½ zᵀpz s.t. a z + s = b, s in (zero cone of n_equal) x (n_nonneg orthant).
+
+    ``tol``: Clarabel's gap tolerances, when less than its default 1e-8 is enough; a solve that
+    ends otherwise than solved at ``tol`` is repeated at the default.
+    """
     import clarabel
 
     settings = clarabel.DefaultSettings()
@@ -135,14 +141,18 @@ def _clarabel(p, a, b, n_equal: int, n_nonneg: int, what: str) -> np.ndarray:
     # thread, since periods are fitted in parallel processes
     settings.direct_solve_method = "faer"
     settings.max_threads = 1
+    if tol is not None:
+        settings.tol_gap_abs = settings.tol_gap_rel = tol
     cones = [clarabel.ZeroConeT(n_equal), clarabel.NonnegativeConeT(n_nonneg)]
     sol = clarabel.DefaultSolver(p, np.zeros(p.shape[0]), a, b, cones, settings).solve()
     if str(sol.status) not in ("Solved", "AlmostSolved"):
+        if tol is not None:
+            return _clarabel(p, a, b, n_equal, n_nonneg, what)
         raise FitError(f"Clarabel ({what}): {sol.status}")
     return np.asarray(sol.x)
 
 
-def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float) -> np.ndarray:
+def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float, tol=None):
     """min ||m x - t||^2 + λ ||d x - e h||^2 + λ κ ||w_cell (h - η)||^2 over lo <= x <= hi.
 
     ``d x`` are the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them,
@@ -171,7 +181,7 @@ def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float) -> 
         ],
         format="csc",
     )
-    return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "rsm")[:k]
+    return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "rsm", tol)[:k]
 
 
 def fit_rsm(
@@ -183,6 +193,7 @@ def fit_rsm(
     strength: float,
     kappa: float = 0.1,
     length_m: np.ndarray | None = None,
+    tol: float | None = None,
 ) -> Fit:
     """RSM with a given λ: edge paces shrunk toward their cells' paces, cells toward one pace.
 
@@ -190,13 +201,14 @@ def fit_rsm(
     beside SSM's squared trip-time residuals and with its bounds. λ = 0 is SSM; a large λ makes
     all edges of a cell move at one speed (where the bounds allow), then the whole network.
     ``length_m`` defaults to ``free_time_s`` (unit speed), which makes h a factor instead of a pace.
-    Unobserved edges get NaN (see :func:`fill`).
+    ``tol``: the solver's tolerance (see :func:`_clarabel`). Unobserved edges get NaN (see
+    :func:`fill`).
     """
     used, m = _columns(a, free_time_s)
     lo, hi = np.ones(len(used)), upper[used]
     t = np.asarray(t_s, float)
     if strength <= 0:
-        x = _clarabel_bounded_lsq(m, t, lo, hi)
+        x = _clarabel_bounded_lsq(m, t, lo, hi, tol)
     else:
         length = (free_time_s if length_m is None else length_m)[used]
         cells = edge_cells[used]
@@ -204,7 +216,7 @@ def fit_rsm(
         b = sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells
         e = (sp.diags(length) @ b).tocsc()
         w_cell = np.sqrt(b.T @ length**2)
-        x = _clarabel_rsm(m, t, lo, hi, free_time_s[used], e, w_cell, strength, kappa)
+        x = _clarabel_rsm(m, t, lo, hi, free_time_s[used], e, w_cell, strength, kappa, tol)
     return _observed_fit(len(free_time_s), used, np.clip(x, lo, hi), float(strength))
 
 
@@ -215,6 +227,11 @@ def _observed_fit(n_edges: int, used: np.ndarray, x: np.ndarray, strength: float
     observed = np.zeros(n_edges, bool)
     observed[used] = True
     return Fit(factor, observed, strength)
+
+
+#: Solver tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense periods
+#: of a Manhattan weekday, with about 20 % less time (benchmark).
+INNER_TOL = 1e-4
 
 
 def choose_strength(
@@ -257,6 +274,7 @@ def choose_strength(
                     strength,
                     options.kappa,
                     length_m,
+                    INNER_TOL,
                 ),
                 edge_cells,
                 upper,

@@ -135,9 +135,11 @@ class Network:
         Whether a passenger car may use the edge.
     shape_start, shape_xy
         Edge ``i``'s polyline is ``shape_xy[shape_start[i]:shape_start[i+1]]`` in network metres.
-    arc_from, arc_to, arc_via_length_m
+    arc_from, arc_to, arc_via_length_m, arc_via_time_s
         Connections usable by passenger cars: from edge, to edge, length of the junction lanes
-        crossed.
+        crossed and their time at the lanes' speed limits.
+    n_other_edges
+        Edges that are neither normal nor internal (crossings, walking areas, connectors).
     """
 
     path: Path
@@ -151,9 +153,11 @@ class Network:
     arc_from: np.ndarray
     arc_to: np.ndarray
     arc_via_length_m: np.ndarray
+    arc_via_time_s: np.ndarray
     proj_parameter: str
     net_offset: tuple[float, float]
     conv_boundary: tuple[float, float, float, float]
+    n_other_edges: int = 0
     _index: dict[str, int] = field(repr=False, default_factory=dict)
 
     @property
@@ -275,9 +279,11 @@ def load_network(net_file: str | Path) -> Network:
     ids, types, lengths, speeds, allowed, shapes = [], [], [], [], [], []
     lane_ok: dict[tuple[str, int], bool] = {}
     internal_len: dict[str, float] = {}
+    internal_time: dict[str, float] = {}
     raw_conns: list[tuple[str, str, int, int, str]] = []
     internal_next: dict[str, str] = {}
     location: dict[str, str] = {}
+    n_other = 0
     try:
         with opener(net_file, "rb") as fh:
             for _, el in ET.iterparse(fh, events=("end",)):
@@ -287,8 +293,10 @@ def load_network(net_file: str | Path) -> Network:
                     lanes = el.findall("lane")
                     if el.get("function") == "internal":
                         # SUMO's router charges an internal edge its first lane's length
+                        length = float(lanes[0].get("length"))
                         for ln in lanes:
-                            internal_len[ln.get("id")] = float(lanes[0].get("length"))
+                            internal_len[ln.get("id")] = length
+                            internal_time[ln.get("id")] = length / float(lanes[0].get("speed"))
                     elif el.get("function") in (None, "normal") and lanes:
                         ids.append(eid)
                         types.append(el.get("type", ""))
@@ -300,6 +308,8 @@ def load_network(net_file: str | Path) -> Network:
                         allowed.append(any(oks))
                         shape = el.get("shape") or lanes[len(lanes) // 2].get("shape")
                         shapes.append(_parse_shape(shape))
+                    else:
+                        n_other += 1
                     el.clear()
                 elif tag == "connection":
                     frm, to = el.get("from"), el.get("to")
@@ -332,18 +342,20 @@ def load_network(net_file: str | Path) -> Network:
             "or with netconvert --proj.utm so that trip coordinates can be placed"
         )
     index = {e: i for i, e in enumerate(ids)}
-    arcs: dict[tuple[int, int], float] = {}
+    arcs: dict[tuple[int, int], tuple[float, float]] = {}
     for frm, to, fl, tl, via in raw_conns:
         if frm not in index or to not in index:
             continue
         if not (lane_ok.get((frm, fl), False) and lane_ok.get((to, tl), False)):
             continue
-        via_len, lane, hops = 0.0, via, 0
+        via_len, via_s, lane, hops = 0.0, 0.0, via, 0
         while lane and hops < 8:
             via_len += internal_len.get(lane, 0.0)
+            via_s += internal_time.get(lane, 0.0)
             lane, hops = internal_next.get(lane, ""), hops + 1
         key = (index[frm], index[to])
-        arcs[key] = min(via_len, arcs.get(key, np.inf))
+        best = arcs.get(key, (np.inf, np.inf))
+        arcs[key] = (min(via_len, best[0]), min(via_s, best[1]))
     keys = sorted(arcs)
     arc_arr = np.array(keys, dtype=np.int64).reshape(-1, 2)
     offsets = np.cumsum([0] + [len(s) for s in shapes])
@@ -363,9 +375,11 @@ def load_network(net_file: str | Path) -> Network:
         shape_xy=np.concatenate(shapes),
         arc_from=arc_arr[:, 0],
         arc_to=arc_arr[:, 1],
-        arc_via_length_m=np.array([arcs[k] for k in keys]),
+        arc_via_length_m=np.array([arcs[k][0] for k in keys]),
+        arc_via_time_s=np.array([arcs[k][1] for k in keys]),
         proj_parameter=proj,
         net_offset=(offset[0], offset[1]),
         conv_boundary=(boundary[0], boundary[1], boundary[2], boundary[3]),
+        n_other_edges=n_other,
         _index=index,
     )

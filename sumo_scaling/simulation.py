@@ -3,7 +3,8 @@
 Requests become SUMO persons with a taxi ride at their request time; taxis use the ``traci``
 dispatch algorithm, so only :class:`~sumo_scaling.controller.FleetController` assigns them. At
 every period of the travel times, each edge's time is set for routing
-(``edge.adaptTraveltime``) and its speed so that vehicles also drive at it (``edge.setMaxSpeed``).
+(``edge.adaptTraveltime``, and in the rerouting engine that taxis route with) and its speed so that
+vehicles also drive at it (``edge.setMaxSpeed``).
 A rebalancing move is a ride of a placeholder person at the target (the only way to move an idle
 taxi that works in both micro and meso); its distance is counted as repositioning.
 """
@@ -113,6 +114,10 @@ class TravelTimes:
         edges = np.concatenate([self.begin_s, self.end_s])
         return sorted({float(t) for t in edges if begin < t < end})
 
+    def least(self, begin: float, end: float, network: Network) -> np.ndarray:
+        """Every edge's least travel time in ``[begin, end)``."""
+        return np.min([self.at(t, network) for t in [begin, *self.changes(begin, end)]], axis=0)
+
 
 @dataclass
 class SimulationResult:
@@ -129,6 +134,7 @@ def _vtype_file(path: Path, config: SimulationConfig) -> Path:
         "<additional>\n"
         '    <vType id="taxi" vClass="passenger" personCapacity="1" speedDev="0">\n'
         '        <param key="has.taxi.device" value="true"/>\n'
+        '        <param key="has.rerouting.device" value="true"/>\n'
         f'        <param key="device.taxi.pickUpDuration" value="{config.pickup_duration_s}"/>\n'
         f'        <param key="device.taxi.dropOffDuration" value="{config.dropoff_duration_s}"/>\n'
         "    </vType>\n"
@@ -138,8 +144,18 @@ def _vtype_file(path: Path, config: SimulationConfig) -> Path:
     return path
 
 
-def start_sumo(network: Network, work: Path, config: SimulationConfig, tripinfo: Path) -> None:
-    """Start libsumo headless with the taxi device under TraCI dispatch."""
+def start_sumo(
+    network: Network,
+    work: Path,
+    config: SimulationConfig,
+    tripinfo: Path,
+    landmarks: Path | None = None,
+) -> None:
+    """Start libsumo headless with the taxi device under TraCI dispatch.
+
+    With ``landmarks`` (from :func:`write_landmarks`), taxis route with SUMO's landmark A*
+    (ALT), which SUMO loads when it inserts the first taxi.
+    """
     import libsumo
 
     args = [
@@ -177,17 +193,68 @@ def start_sumo(network: Network, work: Path, config: SimulationConfig, tripinfo:
     ]
     if config.meso:
         args.append("--mesosim")
+    if landmarks is not None:
+        args += ["--astar.landmark-distances", str(landmarks)]
     libsumo.start(args)
 
 
-def apply_traveltimes(network: Network, traveltime_s: np.ndarray, speed_correction: float) -> None:
-    """Routing times and driving speeds of every edge for the current period."""
+def write_landmarks(network: Network, path: Path, least_s: np.ndarray, n: int = 16) -> Path | None:
+    """SUMO's landmark table for A* (ALT), on the least travel times of the run.
+
+    Landmarks are the edges farthest from the centre in ``n`` angular sectors; their distances
+    from and to every edge are shortest paths on ``least_s`` and the junctions' fixed times, so
+    the bounds hold in every period. ``None`` (plain A*) for a network that SUMO numbers
+    differently from :class:`Network` (crossings, walking areas).
+    """
+    from scipy.sparse.csgraph import connected_components, dijkstra
+
+    if network.n_other_edges:
+        return None
+    n_e = network.n_edges
+    graph = sp.csr_matrix(
+        (least_s[network.arc_to] + network.arc_via_time_s, (network.arc_from, network.arc_to)),
+        shape=(n_e, n_e),
+    )
+    _, comp = connected_components(graph, directed=True, connection="strong")
+    xy = network.centroid_xy
+    cand = np.flatnonzero(
+        (comp == np.bincount(comp).argmax()) & network.passenger & np.isfinite(xy).all(axis=1)
+    )
+    d = xy[cand] - xy[cand].mean(axis=0)
+    sector = ((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * n).astype(int) % n
+    order = np.lexsort((-np.hypot(d[:, 0], d[:, 1]), sector))
+    marks = cand[order[np.r_[True, sector[order][1:] != sector[order][:-1]]]]
+    # SUMO's distances leave out the costs of both end edges
+    dist_from = dijkstra(graph, indices=marks) - least_s[None, :]
+    dist_to = dijkstra(graph.T.tocsr(), indices=marks) - least_s[marks][:, None]
+    lines = [f"{network.edge_id[m]}\n" for m in marks]
+    for i, m in enumerate(marks):
+        lm = network.edge_id[m]
+        pair = [np.floor(np.clip(x[i], 0, None) * 1000) / 1000 for x in (dist_from, dist_to)]
+        for e, df, dt in zip(network.edge_id, *(np.where(np.isfinite(x), x, -1) for x in pair)):
+            lines.append(f"{lm} {e} {df:.3f} {dt:.3f}\n")
+    return write_text_atomic(path, "".join(lines))
+
+
+def apply_traveltimes(
+    network: Network,
+    traveltime_s: np.ndarray,
+    speed_correction: float,
+    router_vehicle: str | None = None,
+) -> None:
+    """Routing times and driving speeds of every edge for the current period.
+
+    Taxis route with SUMO's rerouting engine, which keeps its own edge times: with
+    ``router_vehicle`` (any vehicle with a rerouting device) they are set too.
+    """
     import libsumo
 
     speed = network.length_m / traveltime_s * speed_correction
-    for e, tt, v in zip(network.edge_id, traveltime_s, speed):
-        libsumo.edge.adaptTraveltime(e, float(tt))
-        libsumo.edge.setMaxSpeed(e, float(v))
+    for e, tt, v in zip(network.edge_id, traveltime_s.tolist(), speed.tolist()):
+        libsumo.edge.adaptTraveltime(e, tt)
+        libsumo.edge.setMaxSpeed(e, v)
+        if router_vehicle is not None:
+            libsumo.vehicle.setParameter(router_vehicle, f"device.rerouting.edge:{e}", str(tt))
 
 
 class _Fleet:
@@ -577,6 +644,14 @@ class _Run:
                 del self.phantom_active[pid]
 
 
+def _router_vehicle(fleet: _Fleet) -> str | None:
+    """A taxi in the network, through which the rerouting engine's edge times are set."""
+    import libsumo
+
+    present = set(libsumo.vehicle.getIDList())
+    return next((v for v in fleet.ids if v in present), None)
+
+
 def simulate(
     network: Network,
     requests: pd.DataFrame,
@@ -635,7 +710,9 @@ def simulate(
         bar = tqdm(
             total=int(end - begin), desc=f"simulate {traveltimes.name}", unit=" s", leave=False
         )
-    start_sumo(network, work, config, tripinfo_tmp)
+    least_s = traveltimes.least(begin, end, network)
+    landmarks = write_landmarks(network, work / "landmarks.txt", least_s)
+    start_sumo(network, work, config, tripinfo_tmp, landmarks)
     sim_end = begin
     try:
         fleet = run.insert_fleet()
@@ -651,10 +728,11 @@ def simulate(
             libsumo.simulationStep(t)
             if bar is not None:
                 bar.update(1)
-            if t in changes:
+            # the first step inserted the taxis and started SUMO's router: its times now
+            if t in changes or t == begin + 1.0:
                 tt = traveltimes.at(t, network)
                 run.ctl.set_traveltimes(tt)
-                apply_traveltimes(network, tt, config.speed_correction)
+                apply_traveltimes(network, tt, config.speed_correction, _router_vehicle(fleet))
             run.dispatch_phantoms(fleet)
             run.check_deadlines(fleet, t)
             if run.phantom_active:
@@ -682,6 +760,8 @@ def simulate(
         libsumo.close()
     except Exception as exc:  # noqa: BLE001 - closing must not hide the results
         run._error(f"close: {exc}")
+    if landmarks is not None:
+        landmarks.unlink(missing_ok=True)
     wall = time.perf_counter() - clock
     result = summarise(run, tripinfo_tmp, work / "statistics.xml", sim_end, complete, failure)
     result.wall_s = wall

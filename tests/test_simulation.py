@@ -295,3 +295,59 @@ def test_config_validation():
         SimulationConfig(fleet=0).validated()
     with pytest.raises(InputError, match="begin"):
         replace(SimulationConfig(), begin_s=100.0, end_s=50.0).validated()
+
+
+def _route_cost_s(net, traveltime_s, edges) -> float:
+    idx = net.index(list(edges))
+    via = dict(zip(zip(net.arc_from.tolist(), net.arc_to.tolist()), net.arc_via_time_s.tolist()))
+    return float(traveltime_s[idx[1:]].sum() + sum(via[a, b] for a, b in zip(idx[:-1], idx[1:])))
+
+
+@pytest.mark.parametrize("meso", [True, False], ids=["meso", "micro"])
+def test_taxis_route_on_each_periods_travel_times(setup, tmp_path, meso):
+    """Dispatched taxis take the fastest route of the current period, also after a period in
+    which some edges were slower (SUMO's router keeps its own edge times)."""
+    import libsumo
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from sumo_scaling.simulation import apply_traveltimes, start_sumo, write_landmarks
+
+    net = setup[0]
+    rng = np.random.default_rng(5)
+    periods = [net.free_flow_time_s * rng.uniform(1.0, 4.0, net.n_edges) for _ in range(3)]
+    config = SimulationConfig(fleet=1, begin_s=0.0, end_s=600.0, meso=meso)
+    landmarks = write_landmarks(net, tmp_path / "landmarks.txt", np.min(periods, axis=0))
+    start_sumo(net, tmp_path, config, tmp_path / "tripinfo.xml", landmarks)
+    graph = csr_matrix((np.ones(len(net.arc_from)), (net.arc_from, net.arc_to)))
+    comp = connected_components(graph, connection="strong")[1]
+    edges = np.flatnonzero((comp == np.bincount(comp).argmax()) & (net.length_m > 40))
+    ratios = []
+    try:
+        apply_traveltimes(net, periods[0], 1.0)
+        for k in range(45):
+            tt = periods[k // 15]
+            a, b, c = rng.choice(edges, 3)
+            libsumo.route.add(f"r{k}", [net.edge_id[a]])
+            libsumo.vehicle.add(f"t{k}", f"r{k}", typeID="taxi", depart="now")
+            libsumo.person.add(f"p{k}", net.edge_id[b], 1.0)
+            libsumo.person.appendDrivingStage(f"p{k}", net.edge_id[c], "taxi")
+            libsumo.simulationStep()
+            libsumo.simulationStep()
+            if k % 15 == 0:
+                apply_traveltimes(net, tt, 1.0, f"t{k}")
+            res = [r.id for r in libsumo.person.getTaxiReservations(0) if r.persons == (f"p{k}",)]
+            libsumo.vehicle.dispatchTaxi(f"t{k}", res * 2)
+            route = libsumo.vehicle.getRoute(f"t{k}")
+            start = route[libsumo.vehicle.getRouteIndex(f"t{k}")]
+            # SUMO's own router on the period's times (edge.adaptTraveltime)
+            to_b = libsumo.simulation.findRoute(start, net.edge_id[b]).edges
+            to_c = libsumo.simulation.findRoute(net.edge_id[b], net.edge_id[c]).edges
+            fastest = _route_cost_s(net, tt, to_b + to_c[1:])
+            ratios.append(_route_cost_s(net, tt, route[route.index(start) :]) / fastest)
+    finally:
+        libsumo.close()
+    log = (tmp_path / "sumo-messages.log").read_text()
+    assert "landmark" not in log.lower() and not (tmp_path / "landmarks.txt.missing").exists()
+    assert len(ratios) == 45
+    assert max(ratios) < 1.0 + 1e-6
