@@ -127,7 +127,9 @@ def _clarabel_bounded_lsq(
     return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "ssm", tol)[:k]
 
 
-def _clarabel(p, a, b, n_equal: int, n_nonneg: int, what: str, tol: float | None = None):
+def _clarabel(
+    p, a, b, n_equal: int, n_nonneg: int, what: str, tol: float | None = None
+) -> np.ndarray:
     """Solve min ½ zᵀpz s.t. a z + s = b, s in (zero cone of n_equal) x (n_nonneg orthant).
 
     ``tol``: Clarabel's gap tolerances, when less than its default 1e-8 is enough; a solve that
@@ -152,7 +154,9 @@ def _clarabel(p, a, b, n_equal: int, n_nonneg: int, what: str, tol: float | None
     return np.asarray(sol.x)
 
 
-def _clarabel_rsm(m, t, lo, hi, d, e, w_cell, strength: float, kappa: float, tol=None):
+def _clarabel_rsm(
+    m, t, lo, hi, d, e, w_cell, strength: float, kappa: float, tol: float | None = None
+) -> np.ndarray:
     """min ||m x - t||^2 + λ ||d x - e h||^2 + λ κ ||w_cell (h - η)||^2 over lo <= x <= hi.
 
     ``d x`` are the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them,
@@ -229,8 +233,8 @@ def _observed_fit(n_edges: int, used: np.ndarray, x: np.ndarray, strength: float
     return Fit(factor, observed, strength)
 
 
-#: Solver tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense periods
-#: of a Manhattan weekday, with about 20 % less time (benchmark).
+#: Duality-gap tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense
+#: periods of a Manhattan weekday, with about a fifth fewer solver iterations.
 INNER_TOL = 1e-4
 
 
