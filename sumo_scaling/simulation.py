@@ -198,15 +198,18 @@ def start_sumo(
     libsumo.start(args)
 
 
-def write_landmarks(network: Network, path: Path, least_s: np.ndarray, n: int = 16) -> Path | None:
+def write_landmarks(
+    network: Network, path: Path, least_s: np.ndarray, candidates: np.ndarray, n: int = 16
+) -> Path | None:
     """SUMO's landmark table for A* (ALT), on the least travel times of the run.
 
-    Landmarks are the edges farthest from the centre in ``n`` angular sectors; their distances
+    Landmarks are the ``candidates`` (a mask over edges, mutually reachable: the operator's
+    served edges) farthest from the centre in ``n`` angular sectors; their distances
     from and to every edge are shortest paths on ``least_s`` and the junctions' fixed times, so
     the bounds hold in every period. ``None`` (plain A*) for a network that SUMO numbers
     differently from :class:`Network` (crossings, walking areas).
     """
-    from scipy.sparse.csgraph import connected_components, dijkstra
+    from scipy.sparse.csgraph import dijkstra
 
     if network.n_other_edges:
         return None
@@ -215,11 +218,8 @@ def write_landmarks(network: Network, path: Path, least_s: np.ndarray, n: int = 
         (least_s[network.arc_to] + network.arc_via_time_s, (network.arc_from, network.arc_to)),
         shape=(n_e, n_e),
     )
-    _, comp = connected_components(graph, directed=True, connection="strong")
     xy = network.centroid_xy
-    cand = np.flatnonzero(
-        (comp == np.bincount(comp).argmax()) & network.passenger & np.isfinite(xy).all(axis=1)
-    )
+    cand = np.flatnonzero(candidates & np.isfinite(xy).all(axis=1))
     d = xy[cand] - xy[cand].mean(axis=0)
     sector = ((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * n).astype(int) % n
     order = np.lexsort((-np.hypot(d[:, 0], d[:, 1]), sector))
@@ -711,7 +711,7 @@ def simulate(
             total=int(end - begin), desc=f"simulate {traveltimes.name}", unit=" s", leave=False
         )
     least_s = traveltimes.least(begin, end, network)
-    landmarks = write_landmarks(network, work / "landmarks.txt", least_s)
+    landmarks = write_landmarks(network, work / "landmarks.txt", least_s, run.ctl.served_edge)
     start_sumo(network, work, config, tripinfo_tmp, landmarks)
     sim_end = begin
     try:

@@ -308,8 +308,6 @@ def test_taxis_route_on_each_periods_travel_times(setup, tmp_path, meso):
     """Dispatched taxis take the fastest route of the current period, also after a period in
     which some edges were slower (SUMO's router keeps its own edge times)."""
     import libsumo
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
 
     from sumo_scaling.simulation import apply_traveltimes, start_sumo, write_landmarks
 
@@ -317,11 +315,10 @@ def test_taxis_route_on_each_periods_travel_times(setup, tmp_path, meso):
     rng = np.random.default_rng(5)
     periods = [net.free_flow_time_s * rng.uniform(1.0, 4.0, net.n_edges) for _ in range(3)]
     config = SimulationConfig(fleet=1, begin_s=0.0, end_s=600.0, meso=meso)
-    landmarks = write_landmarks(net, tmp_path / "landmarks.txt", np.min(periods, axis=0))
+    served = FleetController(net).served_edge
+    landmarks = write_landmarks(net, tmp_path / "landmarks.txt", np.min(periods, axis=0), served)
     start_sumo(net, tmp_path, config, tmp_path / "tripinfo.xml", landmarks)
-    graph = csr_matrix((np.ones(len(net.arc_from)), (net.arc_from, net.arc_to)))
-    comp = connected_components(graph, connection="strong")[1]
-    edges = np.flatnonzero((comp == np.bincount(comp).argmax()) & (net.length_m > 40))
+    edges = np.flatnonzero(served & (net.length_m > 40))
     ratios = []
     try:
         apply_traveltimes(net, periods[0], 1.0)
