@@ -4,16 +4,19 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 
 - ``match``: points matched per second;
 - ``route``: trips routed per second, against libsumo ``simulation.findRoute`` on the same pairs;
-- ``fit``: fit time per period against trip count, per method and solver;
+- ``fit``: fit time per period against trip count, per method and solver (the busiest period of
+  the synthetic weekday below, its first n trips);
+- ``fit_periods``: SSM's and RSM's fit time on each real period of the March weekday scenario;
 - ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
   end through the CLI, wall time and peak memory;
 - ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
 - ``fleet``: whole fleet simulations at realistic demand (the March weekday resampled to
   ~300,000 requests a day), 1,500 and 7,500 taxis, meso and micro, as real-time factor.
 
-Usage: ``python benchmarks/run_benchmarks.py [--sections match,route,fit,day,controller,fleet]
-[--day-folds 0,5] [--fleet-window 08:00-09:00]``; sections not run keep their last result in the
-JSON file, and fleet rows of another mode, size or window stay too.
+Usage: ``python benchmarks/run_benchmarks.py
+[--sections match,route,fit,fit_periods,day,controller,fleet] [--day-folds 0,5]
+[--fleet-window 08:00-09:00]``; sections not run keep their last result in the JSON file, and fleet
+rows of another mode, size or window stay too.
 """
 
 from __future__ import annotations
@@ -104,6 +107,60 @@ def bench_route(net_file, net, trips, n_findroute: int = 500) -> dict:
     }
 
 
+def _best_time(fn, *args, repeat_below_s: float = 0.5, **kwargs):
+    """Least wall time of up to 5 calls (one if the first takes ``repeat_below_s`` or more)."""
+    best, out = np.inf, None
+    for _ in range(5):
+        c = time.perf_counter()
+        out = fn(*args, **kwargs)
+        best = min(best, time.perf_counter() - c)
+        if best >= repeat_below_s:
+            break
+    return best, out
+
+
+def bench_fit_periods(net) -> dict:
+    """Per-period fit time of SSM and RSM on the real periods of the March weekday scenario."""
+    cal = calibrate(
+        net, MARCH, CalibrationConfig(methods=("mfm",), folds=0, pool="weekdays"), boundary=BOUNDARY
+    )
+    period = cal.trips.period.to_numpy()
+    t_s = cal.trips.duration_s.to_numpy()
+    key = (cal.trips.origin_edge + "|" + cal.trips.destination_edge).to_numpy()
+    upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
+    common = (net.free_flow_time_s, upper, cal.edge_cells)
+    rows = []
+    for p in range(period.max() + 1):
+        r = np.flatnonzero(period == p)
+        args = (cal.route_matrix[r], t_s[r], key[r], *common)
+        t_ssm, ssm = _best_time(fit_period, "ssm", *args, length_m=net.length_m)
+        t_rsm, rsm = _best_time(fit_period, "rsm", *args, length_m=net.length_m)
+        t_beside, _ = _best_time(fit_period, "rsm", *args, length_m=net.length_m, ssm=ssm)
+        rows.append((len(r), t_ssm, t_rsm, t_beside, rsm.strength))
+    n, t_ssm, t_rsm, t_beside, strength = (np.array(v) for v in zip(*rows))
+    alone, beside = t_rsm / t_ssm, t_beside / t_ssm
+    over = alone > 3.0
+    out = {
+        "periods": len(rows),
+        "trips": int(n.sum()),
+        "trips_per_period_median": int(np.median(n)),
+        "ssm_s_total": round(float(t_ssm.sum()), 2),
+        "rsm_s_total": round(float(t_rsm.sum()), 2),
+        "rsm_beside_ssm_extra_s_total": round(float(t_beside.sum()), 2),
+        "rsm_over_ssm_total": round(float(t_rsm.sum() / t_ssm.sum()), 2),
+        "rsm_over_ssm_median": round(float(np.median(alone)), 2),
+        "rsm_over_ssm_max": round(float(alone.max()), 2),
+        "rsm_beside_ssm_extra_over_ssm_median": round(float(np.median(beside)), 2),
+        "periods_rsm_over_3x_ssm": int(over.sum()),
+        "rsm_s_max_of_those": round(float(t_rsm[over].max()), 3) if over.any() else 0.0,
+        "strengths_chosen": {
+            str(v): int(c) for v, c in zip(*np.unique(strength, return_counts=True))
+        },
+    }
+    print("fit_periods", out, flush=True)
+    return out
+
+
 def bench_fit(net, day_file) -> list[dict]:
     """Per-period fit time on the busiest period's first n trips, per method and solver."""
     cal = calibrate(net, day_file, CalibrationConfig(methods=("mfm",), folds=0), boundary=BOUNDARY)
@@ -133,8 +190,8 @@ def bench_fit(net, day_file) -> list[dict]:
         for method, solver, rsm in cases:
             if solver == "lsq" and n > 300 or solver == "cvxpy" and n > 3000:
                 continue
-            c = time.perf_counter()
-            fit = fit_period(
+            dt, fit = _best_time(
+                fit_period,
                 method,
                 a_all[:n],
                 t_all[:n],
@@ -148,7 +205,6 @@ def bench_fit(net, day_file) -> list[dict]:
                 # a calibration fitting SSM too hands its fit to RSM: RSM's extra time
                 ssm=ssm if solver == "beside ssm" else None,
             )
-            dt = time.perf_counter() - c
             if (method, solver) == ("ssm", "clarabel"):
                 ssm = fit
             a, t = average_by_key(a_all[:n], t_all[:n], key[:n])
@@ -285,7 +341,7 @@ def bench_fleet(net, window: str, fleets=(1500, 7500), modes=("meso", "micro")) 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sections", default="match,route,fit,day")
+    ap.add_argument("--sections", default="match,route,fit,fit_periods,day")
     ap.add_argument("--day-trips", type=int, default=300_000)
     ap.add_argument("--day-folds", default="0,5")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results.json"))
@@ -328,6 +384,8 @@ def main() -> None:
             print("route", result["route"], flush=True)
         if "fit" in sections:
             result["fit"] = bench_fit(net, day_file)
+        if "fit_periods" in sections:
+            result["fit_periods"] = bench_fit_periods(net)
         if "day" in sections:
             result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
             for r in result["day"]:
@@ -353,6 +411,13 @@ def print_table(result: dict) -> None:
         print(
             f"| fit {f['method']}/{f['solver']}, {f['trips']} trips ({f['observations']} OD), "
             f"{f['observed_edges']} edges | {f['seconds']} s |"
+        )
+    if "fit_periods" in result:
+        f = result["fit_periods"]
+        print(
+            f"| fit per real period ({f['periods']} periods of the March weekday, median "
+            f"{f['trips_per_period_median']} trips): RSM / SSM, total, median, max | "
+            f"{f['rsm_over_ssm_total']}x, {f['rsm_over_ssm_median']}x, {f['rsm_over_ssm_max']}x |"
         )
     for d in result.get("day", []):
         print(

@@ -53,6 +53,7 @@ class CalibrationConfig:
     rsm_kappa: float = RsmOptions.kappa
     rsm_inner_folds: int = RsmOptions.inner_folds
     rsm_inner_rounds: int = RsmOptions.inner_rounds
+    rsm_stop_errors: float = RsmOptions.stop_errors
     trip_filter: TripFilter = TripFilter()
 
     def rsm_options(self) -> RsmOptions:
@@ -63,6 +64,7 @@ class CalibrationConfig:
             inner_folds=self.rsm_inner_folds,
             inner_rounds=self.rsm_inner_rounds,
             seed=self.seed + 1,
+            stop_errors=self.rsm_stop_errors,
         )
 
     def validated(self) -> CalibrationConfig:
@@ -84,10 +86,15 @@ class CalibrationConfig:
         strengths = list(self.rsm_strengths) + [self.rsm_strength or 0.0]
         if not self.rsm_strengths or any(not (v >= 0) for v in strengths):
             raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
-        if self.rsm_inner_folds < 2 or self.rsm_inner_rounds < 1 or not self.rsm_kappa > 0:
+        if (
+            self.rsm_inner_folds < 2
+            or self.rsm_inner_rounds < 1
+            or not self.rsm_kappa > 0
+            or not self.rsm_stop_errors > 0
+        ):
             raise InputError(
-                "rsm_inner_folds must be at least 2, rsm_inner_rounds at least 1 "
-                "and rsm_kappa positive"
+                "rsm_inner_folds must be at least 2, rsm_inner_rounds at least 1, "
+                "rsm_kappa and rsm_stop_errors positive (inf: the whole λ grid)"
             )
         for method, solver in self.solvers.items():
             if method not in SOLVERS or solver not in SOLVERS[method]:

@@ -47,7 +47,10 @@ class RsmOptions:
     ``kappa`` weighs the cell level (cell paces toward one network pace) against the edge level
     (edge times toward their cell's pace); ``inner_folds`` splits the training trips for choosing
     λ, of which the first ``inner_rounds`` are held out in turn (1: one validation split, the
-    cheapest).
+    cheapest). The grid is walked from weak to strong and the walk stops at a rising score
+    ``stop_errors`` standard errors (relative ``1/sqrt(n)`` each) above the best: such a λ is
+    clearly worse and, past the minimum of the score curve, so is every stronger one (``inf``
+    walks the whole grid).
     """
 
     strengths: tuple[float, ...] = (0.0, 10.0, 100.0, 1000.0)
@@ -56,6 +59,7 @@ class RsmOptions:
     inner_folds: int = 2
     inner_rounds: int = 1
     seed: int = 1
+    stop_errors: float = 3.0
 
 
 def upper_bounds(speed_mps: np.ndarray, min_speed_mps: float) -> np.ndarray:
@@ -124,68 +128,118 @@ def _clarabel_bounded_lsq(
         ],
         format="csc",
     )
-    return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "ssm", tol)[:k]
+    return _ClarabelQp(a, np.concatenate([t, -lo, hi]), n, 2 * k, "ssm", tol).solve(p)[:k]
 
 
-def _clarabel(
-    p, a, b, n_equal: int, n_nonneg: int, what: str, tol: float | None = None
-) -> np.ndarray:
-    """Solve min ½ zᵀpz s.t. a z + s = b, s in (zero cone of n_equal) x (n_nonneg orthant).
+class _ClarabelQp:
+    """min ½ zᵀpz s.t. a z + s = b, s in (zero cone of n_equal) x (n_nonneg orthant), by Clarabel.
 
-    ``tol``: Clarabel's gap tolerances, when less than its default 1e-8 is enough; a solve that
-    ends otherwise than solved at ``tol`` is repeated at the default.
+    ``p`` may change between solves if its pattern does not: later solves reuse the first one's
+    setup (equilibration and the factorisation's analysis). ``tol``: Clarabel's gap tolerances,
+    when less than its default 1e-8 is enough; a solve that ends otherwise than solved at ``tol``
+    is repeated afresh at the default.
     """
-    import clarabel
 
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    # supernodal factorisation: about 1.8x faster than QDLDL on dense periods (benchmark); one
-    # thread, since periods are fitted in parallel processes
-    settings.direct_solve_method = "faer"
-    settings.max_threads = 1
-    if tol is not None:
-        settings.tol_gap_abs = settings.tol_gap_rel = tol
-    cones = [clarabel.ZeroConeT(n_equal), clarabel.NonnegativeConeT(n_nonneg)]
-    sol = clarabel.DefaultSolver(p, np.zeros(p.shape[0]), a, b, cones, settings).solve()
-    if str(sol.status) not in ("Solved", "AlmostSolved"):
+    def __init__(self, a, b, n_equal: int, n_nonneg: int, what: str, tol: float | None = None):
+        import clarabel
+
+        self.a, self.b, self.what, self.tol = a, b, what, tol
+        self.cones = [clarabel.ZeroConeT(n_equal), clarabel.NonnegativeConeT(n_nonneg)]
+        self.settings = clarabel.DefaultSettings()
+        self.settings.verbose = False
+        # supernodal factorisation: about 1.8x faster than QDLDL on dense periods (benchmark);
+        # one thread, since periods are fitted in parallel processes
+        self.settings.direct_solve_method = "faer"
+        self.settings.max_threads = 1
         if tol is not None:
-            return _clarabel(p, a, b, n_equal, n_nonneg, what)
-        raise FitError(f"Clarabel ({what}): {sol.status}")
-    return np.asarray(sol.x)
+            self.settings.tol_gap_abs = self.settings.tol_gap_rel = tol
+        self._solver = None
+
+    def solve(self, p) -> np.ndarray:
+        import clarabel
+
+        if self._solver is not None and self._solver.is_data_update_allowed():
+            self._solver.update(P=p)
+        else:
+            q = np.zeros(p.shape[0])
+            self._solver = clarabel.DefaultSolver(p, q, self.a, self.b, self.cones, self.settings)
+        sol = self._solver.solve()
+        if str(sol.status) not in ("Solved", "AlmostSolved"):
+            if self.tol is not None:
+                n_equal, n_nonneg = self.cones[0].dim, self.cones[1].dim
+                return _ClarabelQp(self.a, self.b, n_equal, n_nonneg, self.what).solve(p)
+            raise FitError(f"Clarabel ({self.what}): {sol.status}")
+        return np.asarray(sol.x)
 
 
-def _clarabel_rsm(
-    m, t, lo, hi, d, e, w_cell, strength: float, kappa: float, tol: float | None = None
-) -> np.ndarray:
-    """min ||m x - t||^2 + λ ||d x - e h||^2 + λ κ ||w_cell (h - η)||^2 over lo <= x <= hi.
+class _RsmProblem:
+    """One set of averaged trips as RSM's QP, solved for any λ (the matrices are built once).
 
-    ``d x`` are the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them,
-    ``η`` one pace for the network. QP variables: x, h, η and the trip residuals r; the two
-    penalties go into the quadratic form directly.
+    min ||m x - t||² + λ ||d x - e h||² + λ κ ||w_cell (h - η)||² over lo <= x <= hi: ``d x`` are
+    the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them, ``η`` one
+    pace for the network. QP variables: x, h, η and the trip residuals r; the penalties go into the
+    quadratic form directly. λ = 0 is SSM's smaller QP in (x, r); solves at λ > 0 with the same
+    tolerance share one Clarabel setup.
     """
-    n, k = m.shape
-    n_cells = e.shape[1]
-    dd = sp.diags(d)
-    w2 = w_cell**2
-    # ½ zᵀ p z for z = (x, h, η, r), upper triangle: the penalties' Hessian, then ||r||²
-    penalty = sp.bmat(
-        [
-            [dd @ dd, -(dd @ e), None],
-            [None, e.T @ e + kappa * sp.diags(w2), -kappa * sp.csc_matrix(w2[:, None])],
-            [None, None, sp.csc_matrix([[kappa * w2.sum()]])],
-        ]
-    )
-    p = sp.triu(sp.block_diag([2.0 * strength * penalty, 2.0 * sp.identity(n)]), format="csc")
-    eye_k = sp.identity(k, format="csc")
-    a = sp.vstack(
-        [
-            sp.hstack([m, sp.csc_matrix((n, n_cells + 1)), -sp.identity(n)]),
-            sp.hstack([-eye_k, sp.csc_matrix((k, n_cells + 1 + n))]),
-            sp.hstack([eye_k, sp.csc_matrix((k, n_cells + 1 + n))]),
-        ],
-        format="csc",
-    )
-    return _clarabel(p, a, np.concatenate([t, -lo, hi]), n, 2 * k, "rsm", tol)[:k]
+
+    def __init__(self, a, t_s, free_time_s, upper, edge_cells, kappa: float, length_m=None):
+        self.used, self.m = _columns(a, free_time_s)
+        self.lo, self.hi = np.ones(len(self.used)), upper[self.used]
+        self.t = np.asarray(t_s, float)
+        self._inputs = (free_time_s, edge_cells, kappa, length_m)
+        self._quadratic = None
+        self._qps: dict[float | None, _ClarabelQp] = {}
+
+    def solve(self, strength: float, tol: float | None = None) -> np.ndarray:
+        """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`_ClarabelQp`."""
+        if strength <= 0:
+            x = _clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
+        else:
+            penalty, data = self._quadratic or self._build()
+            qp = self._qps.get(tol) or self._new_qp(tol)
+            x = qp.solve((2.0 * strength * penalty + data).tocsc())
+        return np.clip(x[: len(self.used)], self.lo, self.hi)
+
+    def _new_qp(self, tol: float | None) -> _ClarabelQp:
+        n, k = self.m.shape
+        n_cells = self._quadratic[0].shape[0] - k - 1 - n
+        eye_k = sp.identity(k, format="csc")
+        a = sp.vstack(
+            [
+                sp.hstack([self.m, sp.csc_matrix((n, n_cells + 1)), -sp.identity(n)]),
+                sp.hstack([-eye_k, sp.csc_matrix((k, n_cells + 1 + n))]),
+                sp.hstack([eye_k, sp.csc_matrix((k, n_cells + 1 + n))]),
+            ],
+            format="csc",
+        )
+        b = np.concatenate([self.t, -self.lo, self.hi])
+        self._qps[tol] = _ClarabelQp(a, b, n, 2 * k, "rsm", tol)
+        return self._qps[tol]
+
+    def _build(self):
+        free_time_s, edge_cells, kappa, length_m = self._inputs
+        used, (n, k) = self.used, self.m.shape
+        length = (free_time_s if length_m is None else length_m)[used]
+        cells = edge_cells[used]
+        cells = cells[:, np.flatnonzero(cells.getnnz(axis=0) > 0)]
+        b = sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells
+        e = (sp.diags(length) @ b).tocsc()
+        w2 = b.T @ length**2
+        dd = sp.diags(free_time_s[used])
+        n_cells = e.shape[1]
+        # ½ zᵀ p z for z = (x, h, η, r), upper triangle: the penalties' Hessian, then ||r||²
+        penalty = sp.bmat(
+            [
+                [dd @ dd, -(dd @ e), None],
+                [None, e.T @ e + kappa * sp.diags(w2), -kappa * sp.csc_matrix(w2[:, None])],
+                [None, None, sp.csc_matrix([[kappa * w2.sum()]])],
+            ]
+        )
+        z = k + n_cells + 1
+        penalty = sp.triu(sp.block_diag([penalty, sp.csc_matrix((n, n))]), format="csc")
+        data = sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc")
+        self._quadratic = penalty, data
+        return self._quadratic
 
 
 def fit_rsm(
@@ -202,26 +256,15 @@ def fit_rsm(
     """RSM with a given λ: edge paces shrunk toward their cells' paces, cells toward one pace.
 
     The penalty is in seconds: λ Σ_e (x_e t_e − length_e h_cell(e))² + λ κ Σ_g w_g² (h_g − η)²,
-    beside SSM's squared trip-time residuals and with its bounds. λ = 0 is SSM; a large λ makes
+    beside SSM's squared trip-time residuals and with its bounds; w_g² sums the squared lengths
+    of the cell's edges (an edge in several cells shared equally). λ = 0 is SSM; a large λ makes
     all edges of a cell move at one speed (where the bounds allow), then the whole network.
-    ``length_m`` defaults to ``free_time_s`` (unit speed), which makes h a factor instead of a pace.
-    ``tol``: the solver's tolerance (see :func:`_clarabel`). Unobserved edges get NaN (see
-    :func:`fill`).
+    ``length_m`` defaults to ``free_time_s`` (unit speed), which makes h a factor instead of a
+    pace. ``tol``: the solver's tolerance (see :class:`_ClarabelQp`). Unobserved edges get NaN
+    (see :func:`fill`).
     """
-    used, m = _columns(a, free_time_s)
-    lo, hi = np.ones(len(used)), upper[used]
-    t = np.asarray(t_s, float)
-    if strength <= 0:
-        x = _clarabel_bounded_lsq(m, t, lo, hi, tol)
-    else:
-        length = (free_time_s if length_m is None else length_m)[used]
-        cells = edge_cells[used]
-        cells = cells[:, np.flatnonzero(cells.getnnz(axis=0) > 0)]
-        b = sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells
-        e = (sp.diags(length) @ b).tocsc()
-        w_cell = np.sqrt(b.T @ length**2)
-        x = _clarabel_rsm(m, t, lo, hi, free_time_s[used], e, w_cell, strength, kappa, tol)
-    return _observed_fit(len(free_time_s), used, np.clip(x, lo, hi), float(strength))
+    problem = _RsmProblem(a, t_s, free_time_s, upper, edge_cells, kappa, length_m)
+    return _observed_fit(len(free_time_s), problem.used, problem.solve(strength, tol), strength)
 
 
 def _observed_fit(n_edges: int, used: np.ndarray, x: np.ndarray, strength: float = np.nan) -> Fit:
@@ -230,12 +273,56 @@ def _observed_fit(n_edges: int, used: np.ndarray, x: np.ndarray, strength: float
     factor[used] = x
     observed = np.zeros(n_edges, bool)
     observed[used] = True
-    return Fit(factor, observed, strength)
+    return Fit(factor, observed, float(strength))
 
 
 #: Duality-gap tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense
 #: periods of a Manhattan weekday, with about a fifth fewer solver iterations.
 INNER_TOL = 1e-4
+
+
+def inner_scores(
+    a: sp.csr_matrix,
+    t_s: np.ndarray,
+    od_key: np.ndarray,
+    free_time_s: np.ndarray,
+    upper: np.ndarray,
+    edge_cells: sp.csr_matrix,
+    options: RsmOptions = RsmOptions(),
+    length_m: np.ndarray | None = None,
+) -> tuple[dict[float, float], int]:
+    """Median absolute error on the inner validation trips of each λ walked, weak to strong.
+
+    Returns the scores and the number of validation trips (see :class:`RsmOptions` for the
+    walk and its stop).
+    """
+    from .evaluation import assign_folds
+
+    folds = assign_folds(np.zeros(len(t_s), np.int64), options.inner_folds, options.seed)
+    rounds = range(max(1, min(options.inner_rounds, options.inner_folds)))
+    validated = folds < len(rounds)
+    clearly_worse = 1.0 + options.stop_errors / np.sqrt(validated.sum())
+    problems = []
+    for f in rounds:
+        train = folds != f
+        a_avg, t_avg = average_by_key(a[train], t_s[train], od_key[train])
+        problems.append(
+            _RsmProblem(a_avg, t_avg, free_time_s, upper, edge_cells, options.kappa, length_m)
+        )
+    err = np.empty(len(t_s))
+    scores: dict[float, float] = {}
+    previous = np.inf
+    for strength in sorted(options.strengths):
+        for f, problem in zip(rounds, problems):
+            fit = _observed_fit(len(free_time_s), problem.used, problem.solve(strength, INNER_TOL))
+            fit = fill(fit, edge_cells, upper)
+            test = folds == f
+            err[test] = np.abs(a[test] @ (fit.factor * free_time_s) - t_s[test])
+        score = scores[float(strength)] = float(np.median(err[validated]))
+        if score > previous and score > min(scores.values()) * clearly_worse:
+            break
+        previous = score
+    return scores, int(validated.sum())
 
 
 def choose_strength(
@@ -250,44 +337,18 @@ def choose_strength(
 ) -> float:
     """λ of the grid chosen by inner cross-validation on these trips.
 
-    The score is the median absolute error on the inner folds; the strongest λ whose score is within
-    a relative ``1/sqrt(n)`` of the best wins (a one-standard-error rule), so that scarce, noisy
-    data lean toward the cells' paces. With too few trips to split, the strongest λ.
+    The score is the median absolute error on the inner folds (:func:`inner_scores`); the strongest
+    λ whose score is within a relative ``1/sqrt(n)`` of the best wins (a one-standard-error rule),
+    so that scarce, noisy data lean toward the cells' paces. With too few trips to split, the
+    strongest λ.
     """
-    from .evaluation import assign_folds
-
-    grid = sorted(options.strengths)
-    n = len(t_s)
-    if n < 5 * options.inner_folds:
-        return float(grid[-1])
-    folds = assign_folds(np.zeros(n, np.int64), options.inner_folds, options.seed)
-    err = np.empty((len(grid), n))
-    rounds = max(1, min(options.inner_rounds, options.inner_folds))
-    validated = folds < rounds
-    for f in range(rounds):
-        train, test = folds != f, folds == f
-        a_avg, t_avg = average_by_key(a[train], t_s[train], od_key[train])
-        for j, strength in enumerate(grid):
-            fit = fill(
-                fit_rsm(
-                    a_avg,
-                    t_avg,
-                    free_time_s,
-                    upper,
-                    edge_cells,
-                    strength,
-                    options.kappa,
-                    length_m,
-                    INNER_TOL,
-                ),
-                edge_cells,
-                upper,
-            )
-            err[j, test] = np.abs(a[test] @ (fit.factor * free_time_s) - t_s[test])
-    # the strongest λ within about one standard error (relative 1/sqrt(n)) of the best median
-    score = np.median(err[:, validated], axis=1)
-    within = np.flatnonzero(score <= score.min() * (1.0 + 1.0 / np.sqrt(validated.sum())))
-    return float(grid[within.max()])
+    if len(t_s) < 5 * options.inner_folds:
+        return float(max(options.strengths))
+    scores, n_validated = inner_scores(
+        a, t_s, od_key, free_time_s, upper, edge_cells, options, length_m
+    )
+    best = min(scores.values()) * (1.0 + 1.0 / np.sqrt(n_validated))
+    return max(strength for strength, score in scores.items() if score <= best)
 
 
 def fit_period(

@@ -29,11 +29,13 @@ def geo_grid(
     speed_mps: float = 13.89,
     jitter_m: float = 25.0,
     seed: int = 0,
+    netconvert_options: tuple[str, ...] = (),
 ) -> Path:
     """A netgenerate grid with jittered junctions (unique shortest paths), placed in Manhattan.
 
     netgenerate writes no geo-projection; the <location> is replaced by one that puts the grid's
-    origin at :data:`ORIGIN_LONLAT` in UTM zone 18.
+    origin at :data:`ORIGIN_LONLAT` in UTM zone 18. ``netconvert_options`` are added to the
+    import (e.g. sidewalks and crossings).
     """
     prefix = path.with_suffix("")
     subprocess.run(
@@ -76,6 +78,7 @@ def geo_grid(
             "-e",
             f"{prefix}.edg.xml",
             "--no-turnarounds",
+            *netconvert_options,
             "-o",
             str(raw),
         ],

@@ -12,6 +12,7 @@ from sumo_scaling.fitting import (
     fill,
     fit_edges,
     fit_rsm,
+    inner_scores,
     upper_bounds,
 )
 from sumo_scaling.network import load_network
@@ -82,6 +83,31 @@ def test_strength_vanishes_with_plentiful_exact_trips(grid_net):
     rsm = fit_rsm(a_avg, t_avg, free, upper, cells, strength, length_m=net.length_m)
     ssm = fit_edges("ssm", a_avg, t_avg, free, upper)
     np.testing.assert_allclose(rsm.factor[rsm.observed], ssm.factor[ssm.observed], rtol=1e-4)
+
+
+def test_strength_walk_stops_only_where_no_stronger_strength_can_win(grid_net, big_grid):
+    # plentiful exact trips, fewer noisy ones, scarce noisy ones
+    exact = np.random.default_rng(7).uniform(1.0, 3.0, load_network(grid_net).n_edges)
+    cases = (
+        (grid_net, 900, 0.0, exact, [0.0, 10.0]),
+        (big_grid, 300, 0.05, None, [0.0, 10.0, 100.0]),
+        (big_grid, 15, 0.3, None, [0.0, 10.0, 100.0, 1000.0]),
+    )
+    for grid_file, n, noise, factor, walked in cases:
+        net, a, t, key, _ = _period(grid_file, n, noise, 5, factor)
+        cells, _ = net.edge_cells(400.0)
+        args = (a, t, key, net.free_flow_time_s, upper_bounds(net.speed_mps, 1.609 / 3.6), cells)
+        whole = RsmOptions(stop_errors=np.inf)
+        scores, _ = inner_scores(*args, RsmOptions(), net.length_m)
+        all_scores, _ = inner_scores(*args, whole, net.length_m)
+        assert list(scores) == walked, (n, scores)
+        assert all(scores[s] == all_scores[s] for s in scores)
+        # the strengths skipped score clearly worse than the best, and the choice is the same
+        skipped = [all_scores[s] for s in all_scores if s not in scores]
+        assert all(v > 1.3 * min(scores.values()) for v in skipped), (scores, all_scores)
+        assert choose_strength(*args, RsmOptions(), net.length_m) == choose_strength(
+            *args, whole, net.length_m
+        )
 
 
 def test_strength_grows_and_speeds_approach_cell_means_when_data_are_scarce(big_grid):

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from synthetic import geo_grid
 
 from sumo_scaling.controller import FleetController, OperatorParams
 from sumo_scaling.network import load_network
@@ -303,15 +304,13 @@ def _route_cost_s(net, traveltime_s, edges) -> float:
     return float(traveltime_s[idx[1:]].sum() + sum(via[a, b] for a, b in zip(idx[:-1], idx[1:])))
 
 
-@pytest.mark.parametrize("meso", [True, False], ids=["meso", "micro"])
-def test_taxis_route_on_each_periods_travel_times(setup, tmp_path, meso):
-    """Dispatched taxis take the fastest route of the current period, also after a period in
-    which some edges were slower (SUMO's router keeps its own edge times)."""
+def _dispatched_route_ratios(net, tmp_path, meso: bool) -> tuple[list[float], bool]:
+    """Cost of 45 dispatched taxi routes over SUMO's fastest, across three periods of random edge
+    times; and whether a landmark table was used."""
     import libsumo
 
     from sumo_scaling.simulation import apply_traveltimes, start_sumo, write_landmarks
 
-    net = setup[0]
     rng = np.random.default_rng(5)
     periods = [net.free_flow_time_s * rng.uniform(1.0, 4.0, net.n_edges) for _ in range(3)]
     config = SimulationConfig(fleet=1, begin_s=0.0, end_s=600.0, meso=meso)
@@ -345,6 +344,31 @@ def test_taxis_route_on_each_periods_travel_times(setup, tmp_path, meso):
     finally:
         libsumo.close()
     log = (tmp_path / "sumo-messages.log").read_text()
-    assert "landmark" not in log.lower() and not (tmp_path / "landmarks.txt.missing").exists()
+    assert "landmark" not in log.lower(), log
+    return ratios, landmarks is not None
+
+
+@pytest.mark.parametrize("meso", [True, False], ids=["meso", "micro"])
+def test_taxis_route_on_each_periods_travel_times(setup, tmp_path, meso):
+    """Dispatched taxis take the fastest route of the current period, also after a period in
+    which some edges were slower (SUMO's router keeps its own edge times)."""
+    ratios, with_landmarks = _dispatched_route_ratios(setup[0], tmp_path, meso)
+    assert with_landmarks
+    assert len(ratios) == 45
+    assert max(ratios) < 1.0 + 1e-6
+
+
+def test_taxis_route_by_plain_astar_on_a_network_with_crossings(tmp_path):
+    """SUMO numbers crossings and walking areas among its edges: no landmark table is written
+    (its rows would not match), and taxis still take each period's fastest route."""
+    grid = geo_grid(
+        tmp_path / "walk.net.xml",
+        number=5,
+        netconvert_options=("--sidewalks.guess", "--crossings.guess"),
+    )
+    net = load_network(grid)
+    assert net.n_other_edges > 0
+    ratios, with_landmarks = _dispatched_route_ratios(net, tmp_path, meso=True)
+    assert not with_landmarks
     assert len(ratios) == 45
     assert max(ratios) < 1.0 + 1e-6
