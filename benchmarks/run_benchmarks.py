@@ -153,6 +153,7 @@ def bench_fit_periods(net) -> dict:
         "rsm_beside_ssm_extra_over_ssm_median": round(float(np.median(beside)), 2),
         "periods_rsm_over_3x_ssm": int(over.sum()),
         "rsm_s_max_of_those": round(float(t_rsm[over].max()), 3) if over.any() else 0.0,
+        "trips_max_of_those": int(n[over].max()) if over.any() else 0,
         "strengths_chosen": {
             str(v): int(c) for v, c in zip(*np.unique(strength, return_counts=True))
         },
