@@ -11,7 +11,8 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
   end through the CLI, wall time and peak memory;
 - ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
 - ``fleet``: whole fleet simulations at realistic demand (the March weekday resampled to
-  ~300,000 requests a day), 1,500 and 7,500 taxis, meso and micro, as real-time factor.
+  ~300,000 requests a day), 1,500 and 7,500 taxis, meso and micro, as real-time factor; on
+  free-flow edge times or those of ``--fleet-weights``.
 
 Usage: ``python benchmarks/run_benchmarks.py
 [--sections match,route,fit,fit_periods,day,controller,fleet] [--day-folds 0,5]
@@ -306,9 +307,13 @@ def bench_controller(net, factor: float, repeats: int = 20) -> dict:
     }
 
 
-def bench_fleet(net, window: str, fleets=(1500, 7500), modes=("meso", "micro")) -> list[dict]:
+def bench_fleet(
+    net, window: str, fleets=(1500, 7500), modes=("meso", "micro"), weights: str = ""
+) -> list[dict]:
     from sumo_scaling.requests import build_requests
-    from sumo_scaling.simulation import SimulationConfig, parse_clock, simulate
+    from sumo_scaling.simulation import SimulationConfig, TravelTimes, parse_clock, simulate
+
+    times = TravelTimes.from_weight_file(weights, net) if weights else None
 
     pooled, _, _ = build_requests(net, MARCH, 0, 86400, pool="weekdays", boundary=BOUNDARY)
     scale = 300_000 / len(pooled)
@@ -320,12 +325,13 @@ def bench_fleet(net, window: str, fleets=(1500, 7500), modes=("meso", "micro")) 
     for mode in modes:
         for fleet in fleets:
             cfg = SimulationConfig(fleet=fleet, begin_s=lo, end_s=hi, meso=mode == "meso")
-            res = simulate(net, requests, routes, cfg, progress=True)
+            res = simulate(net, requests, routes, cfg, times, progress=True)
             k = res.kpis
             row = {
                 "mode": mode,
                 "fleet": fleet,
                 "window": window,
+                "edge_times": times.name if times else "free",
                 "demand_scale": round(scale, 3),
                 "requests": k["requests"],
                 "served_share": k["served_share"],
@@ -349,6 +355,7 @@ def main() -> None:
     ap.add_argument("--fleet-window", default="08:00-09:00")
     ap.add_argument("--fleet-sizes", default="1500,7500")
     ap.add_argument("--fleet-modes", default="meso,micro")
+    ap.add_argument("--fleet-weights", default="", help="weight file (default: free flow)")
     args = ap.parse_args()
     sections = args.sections.split(",")
     net_file = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
@@ -366,9 +373,10 @@ def main() -> None:
             args.fleet_window,
             tuple(int(v) for v in args.fleet_sizes.split(",")),
             tuple(args.fleet_modes.split(",")),
+            args.fleet_weights,
         )
-        # a run replaces the row of the same mode, fleet and window; other rows stay
-        key = lambda r: (r["mode"], r["fleet"], r["window"])  # noqa: E731
+        # a run replaces the row of the same mode, fleet, window and edge times; other rows stay
+        key = lambda r: (r["mode"], r["fleet"], r["window"], r.get("edge_times", "free"))  # noqa: E731
         kept = {key(r): r for r in result.get("fleet", [])}
         kept.update({key(r): r for r in rows})
         result["fleet"] = sorted(kept.values(), key=key)
@@ -433,8 +441,10 @@ def print_table(result: dict) -> None:
         )
     for f in result.get("fleet", []):
         ended = "" if f.get("complete", True) else f", stopped after {f['simulated_s']:.0f} s"
+        times = f.get("edge_times", "free")
         print(
-            f"| fleet {f['fleet']} {f['mode']}, {f['window']}, {f['requests']:,} requests | "
+            f"| fleet {f['fleet']} {f['mode']}, {f['window']}, {times} edge times, "
+            f"{f['requests']:,} requests | "
             f"{f['wall_s']} s wall, {f['real_time_factor']}x real time{ended} |"
         )
 
