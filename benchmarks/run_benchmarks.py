@@ -16,8 +16,8 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 
 Usage: ``python benchmarks/run_benchmarks.py
 [--sections match,route,fit,fit_periods,day,controller,fleet] [--day-folds 0,5]
-[--fleet-window 08:00-09:00]``; sections not run keep their last result in the JSON file, and fleet
-rows of another mode, size or window stay too.
+[--fleet-window 08:00-09:00] [--fleet-weights WEIGHTS.xml]``; sections not run keep their last
+result in the JSON file, and fleet rows of another mode, size, window or edge times stay too.
 """
 
 from __future__ import annotations

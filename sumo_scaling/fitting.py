@@ -147,7 +147,7 @@ class _ClarabelQp:
         self.cones = [clarabel.ZeroConeT(n_equal), clarabel.NonnegativeConeT(n_nonneg)]
         self.settings = clarabel.DefaultSettings()
         self.settings.verbose = False
-        # supernodal factorisation: about 1.8x faster than QDLDL on dense periods (benchmark);
+        # supernodal factorisation: 5.5x faster than QDLDL on the densest period (benchmark);
         # one thread, since periods are fitted in parallel processes
         self.settings.direct_solve_method = "faer"
         self.settings.max_threads = 1
@@ -347,8 +347,8 @@ def choose_strength(
     scores, n_validated = inner_scores(
         a, t_s, od_key, free_time_s, upper, edge_cells, options, length_m
     )
-    best = min(scores.values()) * (1.0 + 1.0 / np.sqrt(n_validated))
-    return max(strength for strength, score in scores.items() if score <= best)
+    near_best = min(scores.values()) * (1.0 + 1.0 / np.sqrt(n_validated))
+    return max(strength for strength, score in scores.items() if score <= near_best)
 
 
 def fit_period(
