@@ -113,22 +113,36 @@ def _solve_ssm(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     return _cvxpy_solve(m, t, lo, hi, loss="squares")
 
 
+def _residual_qp(
+    m: sp.csr_matrix,
+    t: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    what: str,
+    n_free: int = 0,
+    tol: float | None = None,
+) -> _ClarabelQp:
+    """Constraints r = m x - t, lo <= x <= hi over z = (x, ``n_free`` other variables, r)."""
+    n, k = m.shape
+    eye_k = sp.identity(k, format="csc")
+    a = sp.vstack(
+        [
+            sp.hstack([m, sp.csc_matrix((n, n_free)), -sp.identity(n)]),
+            sp.hstack([-eye_k, sp.csc_matrix((k, n_free + n))]),
+            sp.hstack([eye_k, sp.csc_matrix((k, n_free + n))]),
+        ],
+        format="csc",
+    )
+    return _ClarabelQp(a, np.concatenate([t, -lo, hi]), n, 2 * k, what, tol)
+
+
 def _clarabel_bounded_lsq(
     m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float | None = None
 ):
     """min ||r||^2 with r = m x - t, lo <= x <= hi, as a Clarabel QP in (x, r)."""
     n, k = m.shape
     p = sp.block_diag([sp.csc_matrix((k, k)), 2.0 * sp.identity(n)], format="csc")
-    eye_k = sp.identity(k, format="csc")
-    a = sp.vstack(
-        [
-            sp.hstack([m, -sp.identity(n)]),
-            sp.hstack([-eye_k, sp.csc_matrix((k, n))]),
-            sp.hstack([eye_k, sp.csc_matrix((k, n))]),
-        ],
-        format="csc",
-    )
-    return _ClarabelQp(a, np.concatenate([t, -lo, hi]), n, 2 * k, "ssm", tol).solve(p)[:k]
+    return _residual_qp(m, t, lo, hi, "ssm", tol=tol).solve(p)[:k]
 
 
 class _ClarabelQp:
@@ -188,6 +202,7 @@ class _RsmProblem:
         self.t = np.asarray(t_s, float)
         self._inputs = (free_time_s, edge_cells, kappa, length_m)
         self._quadratic = None
+        self._n_cells = 0
         self._qps: dict[float | None, _ClarabelQp] = {}
 
     def solve(self, strength: float, tol: float | None = None) -> np.ndarray:
@@ -196,25 +211,12 @@ class _RsmProblem:
             x = _clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
         else:
             penalty, data = self._quadratic or self._build()
-            qp = self._qps.get(tol) or self._new_qp(tol)
-            x = qp.solve((2.0 * strength * penalty + data).tocsc())
+            if tol not in self._qps:
+                # the free variables between x and r: the cells' paces h and η
+                h_eta = self._n_cells + 1
+                self._qps[tol] = _residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
+            x = self._qps[tol].solve((2.0 * strength * penalty + data).tocsc())
         return np.clip(x[: len(self.used)], self.lo, self.hi)
-
-    def _new_qp(self, tol: float | None) -> _ClarabelQp:
-        n, k = self.m.shape
-        n_cells = self._quadratic[0].shape[0] - k - 1 - n
-        eye_k = sp.identity(k, format="csc")
-        a = sp.vstack(
-            [
-                sp.hstack([self.m, sp.csc_matrix((n, n_cells + 1)), -sp.identity(n)]),
-                sp.hstack([-eye_k, sp.csc_matrix((k, n_cells + 1 + n))]),
-                sp.hstack([eye_k, sp.csc_matrix((k, n_cells + 1 + n))]),
-            ],
-            format="csc",
-        )
-        b = np.concatenate([self.t, -self.lo, self.hi])
-        self._qps[tol] = _ClarabelQp(a, b, n, 2 * k, "rsm", tol)
-        return self._qps[tol]
 
     def _build(self):
         free_time_s, edge_cells, kappa, length_m = self._inputs
@@ -226,7 +228,7 @@ class _RsmProblem:
         e = (sp.diags(length) @ b).tocsc()
         w2 = b.T @ length**2
         dd = sp.diags(free_time_s[used])
-        n_cells = e.shape[1]
+        n_cells = self._n_cells = e.shape[1]
         # ½ zᵀ p z for z = (x, h, η, r), upper triangle: the penalties' Hessian, then ||r||²
         penalty = sp.bmat(
             [
