@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import numbers
 import os
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +70,12 @@ class CalibrationConfig:
 
     def validated(self) -> CalibrationConfig:
         """Check every parameter; raises InputError naming the bad one."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type not in ("int", "float", "float | None") or value is None and "None" in f.type:
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise InputError(f"{f.name} must be a number, got {value!r}")
         methods = tuple(m.strip().lower() for m in self.methods if m.strip())
         bad = [m for m in methods if m not in METHODS]
         if bad or not methods:
@@ -86,16 +93,15 @@ class CalibrationConfig:
         strengths = list(self.rsm_strengths) + [self.rsm_strength or 0.0]
         if not self.rsm_strengths or any(not (v >= 0) for v in strengths):
             raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
-        if (
-            self.rsm_inner_folds < 2
-            or self.rsm_inner_rounds < 1
-            or not self.rsm_kappa > 0
-            or not self.rsm_stop_errors > 0
-        ):
-            raise InputError(
-                "rsm_inner_folds must be at least 2, rsm_inner_rounds at least 1, "
-                "rsm_kappa and rsm_stop_errors positive (inf: the whole λ grid)"
-            )
+        rsm_rules = {
+            "rsm_inner_folds": (self.rsm_inner_folds >= 2, "at least 2"),
+            "rsm_inner_rounds": (self.rsm_inner_rounds >= 1, "at least 1"),
+            "rsm_kappa": (self.rsm_kappa > 0, "positive"),
+            "rsm_stop_errors": (self.rsm_stop_errors > 0, "positive (inf: the whole λ grid)"),
+        }
+        for name, (ok, rule) in rsm_rules.items():
+            if not ok:
+                raise InputError(f"{name} must be {rule}, got {getattr(self, name)}")
         for method, solver in self.solvers.items():
             if method not in SOLVERS or solver not in SOLVERS[method]:
                 raise InputError(f"unknown solver {solver!r} for {method!r}: {SOLVERS}")

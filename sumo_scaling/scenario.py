@@ -162,7 +162,7 @@ def load_scenario(path: str | Path) -> Scenario:
         flt["timezone"] = trips["timezone"]
     try:
         config = CalibrationConfig(**cal, trip_filter=TripFilter(**flt)).validated()
-    except TypeError as exc:
+    except (TypeError, InputError) as exc:
         raise InputError(f"{path}: {exc}") from None
     sweep = _sweep_spec(path, doc["simulate"], config) if "simulate" in doc else None
     name = str(doc.get("name", path.stem))

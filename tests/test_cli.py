@@ -259,11 +259,16 @@ def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
     )
     _assert_clean_error(proc, "RSM strengths must be non-negative")
     bad = tmp_path / "bad_rsm.toml"
-    bad.write_text(
-        '[network]\nnet = "x.net.xml"\n[trips]\nfiles = ["t.csv"]\n'
-        "[calibration]\nrsm_inner_folds = 1\n"
+    cases = (
+        ("rsm_inner_folds = 1", "rsm_inner_folds must be at least 2"),
+        ("rsm_stop_errors = 0", "rsm_stop_errors must be positive"),
+        ('rsm_kappa = "high"', "rsm_kappa must be a number, got 'high'"),
     )
-    _assert_clean_error(cli("run", bad), "rsm_inner_folds must be at least 2")
+    for line, message in cases:
+        bad.write_text(
+            f'[network]\nnet = "x.net.xml"\n[trips]\nfiles = ["t.csv"]\n[calibration]\n{line}\n'
+        )
+        _assert_clean_error(cli("run", bad), str(bad), message)
 
 
 def test_bad_simulate_options(midtown_net, midtown_trips, tmp_path):
