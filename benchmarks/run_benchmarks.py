@@ -39,13 +39,16 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sumo_scaling.calibrate import CalibrationConfig, calibrate  # noqa: E402
-from sumo_scaling.demand import resample_trips, write_trips_csv  # noqa: E402
-from sumo_scaling.fitting import RsmOptions, average_by_key, fit_period, upper_bounds  # noqa: E402
-from sumo_scaling.matching import Candidates, EdgeMatcher  # noqa: E402
-from sumo_scaling.network import build_network, load_network  # noqa: E402
-from sumo_scaling.routing import Router, findroute_distance_routes  # noqa: E402
-from sumo_scaling.trips import read_trips  # noqa: E402
+from sumo_scaling.calibration.config import CalibrationConfig  # noqa: E402
+from sumo_scaling.calibration.fitting import fit_period  # noqa: E402
+from sumo_scaling.calibration.pipeline import calibrate  # noqa: E402
+from sumo_scaling.calibration.problem import EdgeTerms, FitProblem, upper_bounds  # noqa: E402
+from sumo_scaling.calibration.rsm import RsmOptions  # noqa: E402
+from sumo_scaling.core.matching import Candidates, EdgeMatcher  # noqa: E402
+from sumo_scaling.core.network import build_network, load_network  # noqa: E402
+from sumo_scaling.core.routing import Router, findroute_distance_routes  # noqa: E402
+from sumo_scaling.core.trips import read_trips  # noqa: E402
+from sumo_scaling.fleet.demand import resample_trips, write_trips_csv  # noqa: E402
 
 NET_DIR = ROOT / "nets" / "manhattan"
 BOUNDARY = NET_DIR / "manhattan-boundary.geojson"
@@ -129,14 +132,14 @@ def bench_fit_periods(net) -> dict:
     t_s = cal.trips.duration_s.to_numpy()
     key = (cal.trips.origin_edge + "|" + cal.trips.destination_edge).to_numpy()
     upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
-    common = (net.free_flow_time_s, upper, cal.edge_cells)
+    edges = EdgeTerms(net.free_flow_time_s, upper, cal.edge_cells, net.length_m)
     rows = []
     for p in range(period.max() + 1):
         r = np.flatnonzero(period == p)
-        args = (cal.route_matrix[r], t_s[r], key[r], *common)
-        t_ssm, ssm = _best_time(fit_period, "ssm", *args, length_m=net.length_m)
-        t_rsm, rsm = _best_time(fit_period, "rsm", *args, length_m=net.length_m)
-        t_beside, _ = _best_time(fit_period, "rsm", *args, length_m=net.length_m, ssm=ssm)
+        problem = FitProblem(cal.route_matrix[r], t_s[r], key[r], edges)
+        t_ssm, ssm = _best_time(fit_period, "ssm", problem)
+        t_rsm, rsm = _best_time(fit_period, "rsm", problem)
+        t_beside, _ = _best_time(fit_period, "rsm", problem, ssm=ssm)
         rows.append((len(r), t_ssm, t_rsm, t_beside, rsm.strength))
     n, t_ssm, t_rsm, t_beside, strength = (np.array(v) for v in zip(*rows))
     alone, beside = t_rsm / t_ssm, t_beside / t_ssm
@@ -172,9 +175,8 @@ def bench_fit(net, day_file) -> list[dict]:
     t_all = cal.trips.duration_s.to_numpy()[busiest]
     key = (cal.trips.origin_edge + "|" + cal.trips.destination_edge).to_numpy()[busiest]
     free = net.free_flow_time_s
-    upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
-    cells = cal.edge_cells
-    fixed = RsmOptions(fixed_strength=30.0)
+    edges = EdgeTerms(free, upper_bounds(net.speed_mps, 1.609 / 3.6), cal.edge_cells, net.length_m)
+    fixed = RsmOptions(strength=30.0)
     cases = (
         ("ssm", "clarabel", None),
         ("ssm", "cvxpy", None),
@@ -192,28 +194,23 @@ def bench_fit(net, day_file) -> list[dict]:
         for method, solver, rsm in cases:
             if solver == "lsq" and n > 300 or solver == "cvxpy" and n > 3000:
                 continue
+            problem = FitProblem(a_all[:n], t_all[:n], key[:n], edges)
             dt, fit = _best_time(
                 fit_period,
                 method,
-                a_all[:n],
-                t_all[:n],
-                key[:n],
-                free,
-                upper,
-                cells,
+                problem,
                 solver if solver != "beside ssm" else None,
                 rsm or RsmOptions(),
-                net.length_m,
                 # a calibration fitting SSM too hands its fit to RSM: RSM's extra time
                 ssm=ssm if solver == "beside ssm" else None,
             )
             if (method, solver) == ("ssm", "clarabel"):
                 ssm = fit
-            a, t = average_by_key(a_all[:n], t_all[:n], key[:n])
+            a, t = problem.averaged()
             r = a @ (fit.factor * free) - t
             label = solver
             if method == "rsm" and solver == "clarabel":
-                label = "clarabel, λ=30" if rsm.fixed_strength else "clarabel, λ by inner CV"
+                label = "clarabel, λ=30" if rsm.strength else "clarabel, λ by inner CV"
             elif solver == "beside ssm":
                 label = "clarabel, λ by inner CV, beside SSM (extra time)"
             rows.append(
@@ -274,7 +271,7 @@ def bench_day(day_file, folds: int, tmp: Path) -> dict:
 
 def bench_controller(net, factor: float, repeats: int = 20) -> dict:
     """One batch on edge times of ``factor`` x free flow (Manhattan's MFM factors are 2-3)."""
-    from sumo_scaling.controller import FleetController
+    from sumo_scaling.fleet.operator import FleetController
 
     ctl = FleetController(net)
     ctl.set_traveltimes(factor * net.free_flow_time_s)
@@ -310,8 +307,10 @@ def bench_controller(net, factor: float, repeats: int = 20) -> dict:
 def bench_fleet(
     net, window: str, fleets=(1500, 7500), modes=("meso", "micro"), weights: str = ""
 ) -> list[dict]:
-    from sumo_scaling.requests import build_requests
-    from sumo_scaling.simulation import SimulationConfig, TravelTimes, parse_clock, simulate
+    from sumo_scaling.core.clock import parse_clock
+    from sumo_scaling.core.weights import TravelTimes
+    from sumo_scaling.fleet.requests import build_requests
+    from sumo_scaling.fleet.simulation import SimulationConfig, simulate
 
     times = TravelTimes.from_weight_file(weights, net) if weights else None
 

@@ -1,20 +1,31 @@
 """sumo-scaling: data-driven spatio-temporal scaling of SUMO travel times from taxi trips.
 
-Pipeline, one module per stage: :mod:`network` (netconvert, arrays) -> :mod:`trips` (read, clean)
--> :mod:`matching` (candidate edges) -> :mod:`routing` (shortest-distance routes) -> :mod:`periods`
--> :mod:`fitting` (MFM, SSM, ASM, fill) -> :mod:`evaluation` -> :mod:`weights` and :mod:`plots`;
-:mod:`calibrate` runs them in order and :mod:`scenario` reads scenario files. The fleet
-simulation: :mod:`requests` -> :mod:`controller` (the operator) -> :mod:`simulation` (libsumo),
-checked by :mod:`replay` and swept over fleet sizes and networks by :mod:`sweep`.
+Two halves on a small shared core:
+
+- :mod:`sumo_scaling.core`: the network (netconvert, arrays), trip records, placing trips on the
+  network (matching, shortest-distance routing), GeoJSON, time of day, SUMO file formats
+  (weight files, tripinfo) and atomic output files.
+- :mod:`sumo_scaling.calibration`: periods -> fits (MFM, SSM, ASM, RSM, fill) -> evaluation ->
+  outputs and plots; :func:`calibrate` runs the pipeline.
+- :mod:`sumo_scaling.fleet`: requests -> the operator (dispatching, rebalancing) -> the libsumo
+  simulation and its KPIs, checked by the replay and swept over fleet sizes and networks.
+
+:mod:`sumo_scaling.scenario` reads scenario files and :mod:`sumo_scaling.cli` is the command line.
 """
 
-from .calibrate import Calibration, CalibrationConfig, calibrate, factor_table, write_outputs
-from .errors import InputError
-from .network import Network, build_network, load_network
-from .requests import build_requests
+from .calibration.config import CalibrationConfig
+from .calibration.outputs import factor_table, write_outputs
+from .calibration.pipeline import Calibration, calibrate
+from .calibration.rsm import RsmOptions
+from .core.errors import InputError
+from .core.network import Network, build_network, load_network
+from .core.placement import PlacementOptions
+from .core.trips import TLC_2016_COLUMNS, TripFilter, read_trips
+from .core.weights import TravelTimes
+from .fleet.operator import OperatorParams
+from .fleet.requests import build_requests
+from .fleet.simulation import SimulationConfig, simulate
 from .scenario import Scenario, load_scenario, run_scenario
-from .simulation import SimulationConfig, TravelTimes, simulate
-from .trips import TLC_2016_COLUMNS, TripFilter, read_trips
 
 __version__ = "0.1.0"
 __all__ = [
@@ -22,6 +33,9 @@ __all__ = [
     "CalibrationConfig",
     "InputError",
     "Network",
+    "OperatorParams",
+    "PlacementOptions",
+    "RsmOptions",
     "Scenario",
     "SimulationConfig",
     "TLC_2016_COLUMNS",

@@ -6,12 +6,36 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
-from .errors import InputError, write_text_atomic
-from .periods import POOLS
+from .calibration.config import METHODS, CalibrationConfig
+from .core.clock import POOLS
+from .core.errors import InputError
+from .core.files import write_text_atomic
+from .core.trips import TripFilter
+from .fleet.simulation import SimulationConfig
 
 EXIT_INPUT = 2
+_CAL, _SIM = CalibrationConfig(), SimulationConfig()
+
+EXAMPLES = """examples:
+  sumo-scaling run scenarios/manhattan-2016-03.toml --out results/march
+  sumo-scaling calibrate --net nets/manhattan/manhattan_highways_2019-10-26.osm.gz \\
+      --trips trips.csv.gz --boundary nets/manhattan/manhattan-boundary.geojson --out results/cal
+  sumo-scaling simulate --net NET.net.xml.gz --weights results/cal/weights_rsm.xml \\
+      --trips trips.csv.gz --fleet 1500 --begin 08:00 --end 09:00 --out results/fleet
+"""
+
+
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Each option's default in its help (where it has one), examples kept as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or action.default is False or "default" in text:
+            return text
+        return f"{text} (default: %(default)s)"
 
 
 def _parse_pairs(text: str | None, option: str, form: str) -> dict[str, str]:
@@ -27,19 +51,21 @@ def _parse_pairs(text: str | None, option: str, form: str) -> dict[str, str]:
     return out
 
 
-def _network_arg(path: str) -> Path:
-    from .network import build_network
+def _network_arg(path: str, progress: bool) -> Path:
+    from .core.network import build_network
 
     p = Path(path)
     if p.name.endswith((".osm", ".osm.gz", ".osm.xml")):
-        return build_network(p)
+        return build_network(p, progress=progress)
     return p
 
 
 def _cmd_net(args: argparse.Namespace) -> None:
-    from .network import build_network, load_network
+    from .core.network import build_network, load_network
 
-    net_file = build_network(args.osm_file, args.output, args.config, force=args.force)
+    net_file = build_network(
+        args.osm_file, args.output, args.config, force=args.force, progress=not args.quiet
+    )
     net = load_network(net_file)
     print(
         f"{net_file}: {net.n_edges} edges, {net.length_m.sum() / 1000:.1f} km, "
@@ -63,14 +89,21 @@ def _print_summary(summary: dict, out: Path) -> None:
                     f"{method:8} {kind:10} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
                     f"{r['exact_share']:11.2%}"
                 )
+        for fail in res.get("failed_fits", []):
+            print(
+                f"warning: {method} failed on the period beginning {fail['period_begin_s']:.0f} s"
+                f" (fold {fail['fold']}): {fail['error']}; MFM's factor used there",
+                file=sys.stderr,
+            )
     print(f"outputs in {out}")
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:
-    from .calibrate import CalibrationConfig, calibrate, write_outputs
-    from .trips import TripFilter
+    from .calibration.outputs import write_outputs
+    from .calibration.pipeline import calibrate
 
-    config = CalibrationConfig(
+    config = replace(
+        _CAL,
         methods=tuple(args.methods.split(",")),
         period_min=args.period_min,
         cell_m=args.cell_m,
@@ -80,11 +113,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         seed=args.seed,
         jobs=args.jobs,
         solvers=_parse_pairs(args.solver, "--solver", "METHOD=SOLVER"),
-        rsm_strength=args.rsm_strength,
-        trip_filter=TripFilter(timezone=args.timezone),
+        rsm=replace(_CAL.rsm, strength=args.rsm_strength),
+        trip_filter=replace(_CAL.trip_filter, timezone=args.timezone),
     )
     cal = calibrate(
-        _network_arg(args.net),
+        _network_arg(args.net, not args.quiet),
         args.trips,
         config,
         boundary=args.boundary,
@@ -113,137 +146,190 @@ def _cmd_run(args: argparse.Namespace) -> None:
         print(f"fleet sweep written to {written['sweep'].parent}")
 
 
+def _speed_correction(text: str) -> float | None:
+    """``auto`` (None) or a positive factor."""
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0:
+        raise InputError(f"--speed-correction must be a positive number or 'auto', got {text!r}")
+    return value
+
+
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from dataclasses import replace
+    import numpy as np
 
-    from .controller import OperatorParams
-    from .network import load_network
-    from .requests import build_requests
-    from .simulation import SimulationConfig, TravelTimes, parse_clock, simulate
-    from .sweep import corrected_config
+    from .core.clock import parse_clock
+    from .core.network import load_network
+    from .core.weights import TravelTimes
+    from .fleet.requests import build_requests, request_span
+    from .fleet.simulation import simulate
+    from .fleet.sweep import corrected_config
 
-    net = load_network(_network_arg(args.net))
-    config = SimulationConfig(
+    progress = not args.quiet
+    begin = parse_clock(args.begin, "--begin") if args.begin is not None else None
+    end = parse_clock(args.end, "--end") if args.end is not None else None
+    if begin is not None and end is not None and not end > begin:
+        raise InputError(f"--end ({args.end}) must be after --begin ({args.begin})")
+    correction = _speed_correction(args.speed_correction)
+    config = replace(
+        _SIM,
         fleet=args.fleet,
-        begin_s=parse_clock(args.begin, "--begin"),
-        end_s=parse_clock(args.end, "--end"),
         seed=args.seed,
         meso=not args.micro,
-        operator=OperatorParams(),
         cell_m=args.cell_m,
         zones=args.zones or "",
-    ).validated()
-    if args.speed_correction != "auto":
-        try:
-            config = replace(config, speed_correction=float(args.speed_correction)).validated()
-        except ValueError:
-            raise InputError(
-                f"--speed-correction must be a number or 'auto', got {args.speed_correction!r}"
-            ) from None
-    tt = (
-        TravelTimes.from_weight_file(args.weights, net)
-        if args.weights
-        else TravelTimes.free_flow(net)
+        speed_correction=correction or 1.0,
     )
-    requests, routes, dropped = build_requests(
+    net = load_network(_network_arg(args.net, progress))
+    tt = TravelTimes.from_weight_file(args.weights, net) if args.weights else None
+    config = config.validated()  # fleet and zones before the trips are read
+    requests, routes, _ = build_requests(
         net,
         args.trips,
-        config.begin_s,
-        config.end_s,
+        begin if begin is not None else 0.0,
+        end if end is not None else np.inf,
         pool=args.pool,
         demand_scale=args.demand_scale,
         seed=args.seed,
         boundary=args.boundary,
-        progress=not args.quiet,
+        progress=progress,
     )
+    first, last = request_span(requests, config.drain_s)
+    config = replace(
+        config,
+        begin_s=first if begin is None else begin,
+        end_s=last if end is None else end,
+    ).validated()
+    tt = tt or TravelTimes.free_flow(net)
     out = Path(args.out)
-    if args.speed_correction == "auto":
+    if correction is None:
         config, report = corrected_config(net, requests, tt, config)
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "replay.json", json.dumps(report, indent=2) + "\n")
-        first, last = report["rounds"][0], report["rounds"][-1]
+        first_round, last_round = report["rounds"][0], report["rounds"][-1]
         print(
             "replay check (median abs. error simulated vs calibrated): "
-            f"{first['simulated_vs_calibrated']['median_s']:.1f} s uncorrected, "
-            f"{last['simulated_vs_calibrated']['median_s']:.1f} s with speed correction "
+            f"{first_round['simulated_vs_calibrated']['median_s']:.1f} s uncorrected, "
+            f"{last_round['simulated_vs_calibrated']['median_s']:.1f} s with speed correction "
             f"{config.speed_correction}"
         )
-    res = simulate(net, requests, routes, config, tt, out, progress=not args.quiet)
+    res = simulate(net, requests, routes, config, tt, out, progress=progress)
     k = res.kpis
     print(
         f"{k['requests']} requests, {k['served']} served ({k['served_share']:.1%}), "
         f"{k['rejected']} rejected, {k['late_cancelled']} not picked up in time; profit "
         f"{k['profit_usd']:.2f} $; median wait {k['waiting_s']['median']} s; "
-        f"{res.wall_s:.0f} s wall ({k['simulated_s'] / max(res.wall_s, 1e-9):.0f}x real time)"
+        f"{_clock(config.begin_s)}-{_clock(config.end_s)} simulated in {res.wall_s:.0f} s "
+        f"({k['simulated_s'] / max(res.wall_s, 1e-9):.0f}x real time)"
     )
     if not k["complete"]:
         print(f"run incomplete: {k['failure']}", file=sys.stderr)
     print(f"results written to {out}")
 
 
-def _add_pool(p: argparse.ArgumentParser, help_text: str) -> None:
-    p.add_argument("--pool", choices=POOLS, default="none", help=help_text)
+def _clock(seconds: float) -> str:
+    h, m = divmod(int(seconds) // 60, 60)
+    return f"{h:02d}:{m:02d}"
+
+
+def _add_common(p: argparse.ArgumentParser, pool_help: str) -> None:
+    p.add_argument("--pool", choices=POOLS, default=_CAL.pool, help=pool_help)
+    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
+    p.add_argument("--seed", type=int, default=_CAL.seed, help="random seed")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sumo-scaling",
-        description="Calibrate SUMO edge travel times per period from recorded taxi trips.",
+        description="Calibrate SUMO edge travel times per period from recorded taxi trips, "
+        "and drive an AMoD taxi fleet on them in libsumo.",
+        epilog=EXAMPLES,
+        formatter_class=_Help,
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("net", help="import an OSM file with netconvert (cached)")
-    p.add_argument("osm_file")
+    p = sub.add_parser(
+        "net", help="import an OSM file with netconvert (cached)", formatter_class=_Help
+    )
+    p.add_argument("osm_file", help=".osm or .osm.gz")
     p.add_argument("-o", "--output", help="network file (default: beside the OSM file)")
-    p.add_argument("--config", help="netconvert .netccfg with the import options")
+    p.add_argument(
+        "--config", help="netconvert .netccfg (default: netconvert.netccfg beside the OSM file)"
+    )
     p.add_argument("--force", action="store_true", help="rebuild even if cached")
+    p.add_argument("-q", "--quiet", action="store_true", help="no status lines")
     p.set_defaults(func=_cmd_net)
 
-    p = sub.add_parser("calibrate", help="fit factors from trips and write weight files")
+    p = sub.add_parser(
+        "calibrate",
+        help="fit factors from trips and write weight files",
+        formatter_class=_Help,
+        epilog="example:\n  sumo-scaling calibrate --net city.osm.gz --trips trips.csv --out cal",
+    )
     p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
     p.add_argument("--trips", required=True, nargs="+", help="CSV, CSV.gz or Parquet trip files")
-    p.add_argument("--methods", default="mfm,ssm,asm", help="comma-separated: mfm,ssm,asm,rsm")
+    p.add_argument(
+        "--methods", default=",".join(_CAL.methods), help=f"comma-separated, of {','.join(METHODS)}"
+    )
     p.add_argument(
         "--rsm-strength",
         type=float,
-        help="fixed RSM regularisation strength λ (default: chosen by inner cross-validation)",
+        default=_CAL.rsm.strength,
+        help="fixed RSM regularisation strength λ (none: chosen by inner cross-validation)",
     )
-    p.add_argument("--period-min", type=float, default=30.0, help="ΔT_scale in minutes")
-    p.add_argument("--cell-m", type=float, default=1000.0, help="fill grid cell size Δs_cell")
-    p.add_argument("--min-speed-kmh", type=float, default=1.609, help="S_min (1 mph)")
-    p.add_argument("--folds", type=int, default=5, help="cross-validation folds (0: none)")
-    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
-    _add_pool(p, "fold days onto one by time of day")
+    p.add_argument("--period-min", type=float, default=_CAL.period_min, help="ΔT_scale [min]")
+    p.add_argument(
+        "--cell-m", type=float, default=_CAL.cell_m, help="grid cell side Δs_cell of the fill [m]"
+    )
+    p.add_argument(
+        "--min-speed-kmh", type=float, default=_CAL.min_speed_kmh, help="S_min [km/h] (1 mph)"
+    )
+    p.add_argument(
+        "--folds", type=int, default=_CAL.folds, help="held-out folds per period (0: none)"
+    )
+    _add_common(p, "fold days onto one by time of day")
     p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
-    p.add_argument("--timezone", default="America/New_York", help="time zone of naive times")
-    p.add_argument("--seed", type=int, default=0, help="seed of the folds")
-    p.add_argument("--jobs", type=int, default=0, help="fit processes (0: one per core)")
+    p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
+    p.add_argument("--jobs", type=int, default=_CAL.jobs, help="fit processes (0: one per core)")
     p.add_argument(
         "--solver",
         help="METHOD=SOLVER,...: ssm=clarabel|cvxpy|lsq, asm=highs|highs-ds|highs-ipm|cvxpy",
     )
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
     p.set_defaults(func=_cmd_calibrate)
 
-    p = sub.add_parser("simulate", help="AMoD taxi fleet in libsumo on a (calibrated) network")
+    p = sub.add_parser(
+        "simulate",
+        help="AMoD taxi fleet in libsumo on a (calibrated) network",
+        formatter_class=_Help,
+        epilog="example:\n  sumo-scaling simulate --net net.xml.gz --weights cal/weights_rsm.xml "
+        "--trips trips.csv --fleet 300 --out fleet",
+    )
     p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
     p.add_argument("--weights", help="weight file of a calibration (default: free flow)")
     p.add_argument("--trips", required=True, nargs="+", help="trip files the requests come from")
     p.add_argument("--fleet", required=True, type=int, help="number of taxis")
-    p.add_argument("--begin", default="00:00", help="HH:MM of the simulated day")
-    p.add_argument("--end", default="24:00", help="HH:MM of the simulated day")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--begin", help="HH:MM of the simulated day (default: the first request's minute)"
+    )
+    p.add_argument(
+        "--end",
+        help=f"HH:MM (default: {_SIM.drain_s / 60:.0f} min after the last request, to drain)",
+    )
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--meso", action="store_true", help="mesoscopic SUMO (the default)")
     mode.add_argument("--micro", action="store_true", help="microscopic SUMO")
     p.add_argument(
         "--demand-scale", type=float, default=1.0, help="resample K times as many requests"
     )
-    _add_pool(p, "fold days onto one by time of day, as in calibration")
-    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
-    p.add_argument("--cell-m", type=float, default=1000.0, help="rebalancing region size")
+    _add_common(p, "fold days onto one by time of day, as in calibration")
+    p.add_argument("--cell-m", type=float, default=_SIM.cell_m, help="rebalancing region side [m]")
     p.add_argument("--zones", help="GeoJSON of rebalancing zones, one per Feature (default: cells)")
     p.add_argument(
         "--speed-correction",
@@ -251,17 +337,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="factor on edge speeds, or 'auto': from a replay check of the busiest 30 min",
     )
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("run", help="network, calibration and report from a scenario TOML")
-    p.add_argument("scenario")
+    p = sub.add_parser(
+        "run",
+        help="network, calibration and fleet sweep from a scenario TOML",
+        formatter_class=_Help,
+    )
+    p.add_argument("scenario", help="scenario .toml (see scenarios/)")
     p.add_argument("--out", help="output directory (default: the scenario's)")
     p.add_argument("--no-simulate", action="store_true", help="skip the [simulate] sweep")
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_run)
     return parser
+
+
+def _error(message: str) -> None:
+    """One clean line on stderr, after whatever a progress bar left on the line."""
+    lead = "\r\033[K" if sys.stderr.isatty() else ""
+    print(f"{lead}sumo-scaling: error: {message}", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -269,13 +364,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args.func(args)
     except InputError as exc:
-        print(f"sumo-scaling: error: {exc}", file=sys.stderr)
+        _error(str(exc))
         return EXIT_INPUT
     except OSError as exc:
-        print(
-            f"sumo-scaling: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
-            file=sys.stderr,
-        )
+        _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "))
         return EXIT_INPUT
     except KeyboardInterrupt:
         print("sumo-scaling: interrupted", file=sys.stderr)

@@ -16,43 +16,66 @@ Paths are relative to the scenario file. Example::
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from .calibrate import Calibration, CalibrationConfig, calibrate, write_outputs
-from .controller import OperatorParams
-from .errors import InputError, require_file
-from .network import build_network, load_network
-from .simulation import SimulationConfig, TravelTimes, parse_clock
-from .trips import TripFilter
+import numpy as np
+
+from .calibration.config import CalibrationConfig
+from .calibration.outputs import write_outputs
+from .calibration.pipeline import Calibration, calibrate
+from .calibration.rsm import RsmOptions
+from .core.clock import parse_clock
+from .core.errors import InputError, require_file
+from .core.network import build_network, load_network
+from .core.placement import PlacementOptions
+from .core.trips import TripFilter
+from .core.weights import TravelTimes
+from .fleet.operator import OperatorParams
+from .fleet.simulation import SimulationConfig
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
+
+def _names(cls) -> set[str]:
+    return {f.name for f in fields(cls)}
+
+
+#: [calibration] keys of the nested options: RSM's as ``rsm_<field>``, matching's as they are.
+_RSM_KEYS = {f"rsm_{name}": name for name in _names(RsmOptions)}
+_PLACEMENT_KEYS = _names(PlacementOptions)
 _SECTIONS = {
     "network": {"osm", "net", "netconvert_config", "boundary"},
     "trips": {"files", "columns", "timezone"},
-    "calibration": {f.name for f in fields(CalibrationConfig)} - {"trip_filter"},
+    "calibration": (_names(CalibrationConfig) - {"trip_filter", "rsm", "placement"})
+    | set(_RSM_KEYS)
+    | _PLACEMENT_KEYS,
     "filter": {f.name for f in fields(TripFilter)} - {"timezone"},
     "output": {"dir"},
     "simulate": {"fleets", "networks", "begin", "end", "demand_scale"}
-    | ({f.name for f in fields(SimulationConfig)} - {"fleet", "begin_s", "end_s", "operator"})
-    | {f.name for f in fields(OperatorParams)},
+    | (_names(SimulationConfig) - {"fleet", "begin_s", "end_s", "operator"})
+    | _names(OperatorParams),
 }
 
 
 @dataclass(frozen=True)
 class SweepSpec:
-    """The ``[simulate]`` section: fleet sizes x networks on one simulated day."""
+    """The ``[simulate]`` section: fleet sizes x networks on one simulated day.
+
+    ``begin_s``/``end_s`` ``None``: the requests' span (plus the config's drain).
+    """
 
     fleets: tuple[int, ...]
     networks: tuple[str, ...]
     config: SimulationConfig
     demand_scale: float = 1.0
     correct_speeds: bool = True
+    begin_s: float | None = None
+    end_s: float | None = None
 
 
 def _sweep_spec(path: Path, sec: dict, config: CalibrationConfig) -> SweepSpec:
@@ -74,14 +97,16 @@ def _sweep_spec(path: Path, sec: dict, config: CalibrationConfig) -> SweepSpec:
         raise InputError(f"{path}: [simulate] fleets must be positive whole numbers, got {fleets}")
     correction = sec.pop("speed_correction", "auto")
     correct = correction == "auto"
-    op = {k: sec.pop(k) for k in list(sec) if k in {f.name for f in fields(OperatorParams)}}
+    op = {k: sec.pop(k) for k in list(sec) if k in _names(OperatorParams)}
+    span = {
+        key: parse_clock(sec.pop(key), f"{path}: [simulate] {key}") if key in sec else None
+        for key in ("begin", "end")
+    }
     try:
         sim = SimulationConfig(
             fleet=fleets[0],
-            begin_s=parse_clock(sec.pop("begin", "00:00"), f"{path}: [simulate] begin"),
-            end_s=parse_clock(sec.pop("end", "24:00"), f"{path}: [simulate] end"),
-            seed=int(sec.pop("seed", 0)),
-            meso=bool(sec.pop("meso", True)),
+            begin_s=span["begin"] or 0.0,
+            end_s=span["end"] or SimulationConfig.end_s,
             operator=OperatorParams(**op),
             cell_m=float(sec.pop("cell_m", config.cell_m)),
             zones=str((path.parent / sec.pop("zones")).resolve()) if "zones" in sec else "",
@@ -90,7 +115,9 @@ def _sweep_spec(path: Path, sec: dict, config: CalibrationConfig) -> SweepSpec:
         ).validated()
     except (TypeError, ValueError) as exc:
         raise InputError(f"{path}: [simulate] {exc}") from None
-    return SweepSpec(tuple(fleets), tuple(networks), sim, float(demand), correct)
+    return SweepSpec(
+        tuple(fleets), tuple(networks), sim, float(demand), correct, span["begin"], span["end"]
+    )
 
 
 @dataclass
@@ -110,11 +137,11 @@ class Scenario:
     raw: dict[str, Any] = field(default_factory=dict)
     sweep: SweepSpec | None = None
 
-    def network_file(self) -> Path:
+    def network_file(self, progress: bool = False) -> Path:
         """The scenario's network, built from OSM (cached) when it names an OSM file."""
         if self.net is not None:
             return require_file(self.net, f"{self.path}: network file")
-        return build_network(self.osm, config_file=self.netconvert_config)
+        return build_network(self.osm, config_file=self.netconvert_config, progress=progress)
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -157,11 +184,20 @@ def load_scenario(path: str | Path) -> Scenario:
         cal["methods"] = cal["methods"].split(",")
     if "methods" in cal:
         cal["methods"] = tuple(cal["methods"])
+    rsm = {name: cal.pop(key) for key, name in _RSM_KEYS.items() if key in cal}
+    if "strengths" in rsm and not isinstance(rsm["strengths"], str):
+        rsm["strengths"] = tuple(rsm["strengths"])
+    placement = {key: cal.pop(key) for key in _PLACEMENT_KEYS if key in cal}
     flt = dict(doc.get("filter", {}))
     if "timezone" in trips:
         flt["timezone"] = trips["timezone"]
     try:
-        config = CalibrationConfig(**cal, trip_filter=TripFilter(**flt)).validated()
+        config = CalibrationConfig(
+            **cal,
+            placement=PlacementOptions(**placement),
+            rsm=RsmOptions(**rsm),
+            trip_filter=TripFilter(**flt),
+        ).validated()
     except (TypeError, InputError) as exc:
         raise InputError(f"{path}: {exc}") from None
     sweep = _sweep_spec(path, doc["simulate"], config) if "simulate" in doc else None
@@ -193,7 +229,7 @@ def run_scenario(
     """Build the network, calibrate and write all outputs of a scenario, then run its
     ``[simulate]`` sweep if it has one (and ``simulate`` is true)."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    net = sc.network_file()
+    net = sc.network_file(progress)
     cal = calibrate(
         net, sc.trip_files, sc.config, boundary=sc.boundary, columns=sc.columns, progress=progress
     )
@@ -206,24 +242,31 @@ def run_scenario(
 
 def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False) -> Path:
     """The ``[simulate]`` sweep on the weight files a calibration wrote into ``out``."""
-    from .requests import build_requests
-    from .sweep import run_sweep
+    from .fleet.requests import build_requests, request_span
+    from .fleet.sweep import run_sweep
 
     spec = sc.sweep
-    net = network if network is not None else load_network(sc.network_file())
+    net = network if network is not None else load_network(sc.network_file(progress))
     requests, routes, _ = build_requests(
         net,
         sc.trip_files,
-        spec.config.begin_s,
-        spec.config.end_s,
+        spec.begin_s or 0.0,
+        spec.end_s or np.inf,
         pool=sc.config.pool,
         demand_scale=spec.demand_scale,
         seed=spec.config.seed,
         boundary=sc.boundary,
         columns=sc.columns,
         trip_filter=sc.config.trip_filter,
+        placement=sc.config.placement,
         progress=progress,
     )
+    begin, end = request_span(requests, spec.config.drain_s)
+    config = replace(
+        spec.config,
+        begin_s=begin if spec.begin_s is None else spec.begin_s,
+        end_s=end if spec.end_s is None else spec.end_s,
+    ).validated()
     networks = [
         TravelTimes.free_flow(net)
         if name == "free"
@@ -234,7 +277,7 @@ def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False)
         net,
         requests,
         routes,
-        spec.config,
+        config,
         spec.fleets,
         networks,
         out / "simulation",

@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from synthetic import geo_grid  # noqa: E402
 
-from sumo_scaling.network import build_network  # noqa: E402
+from sumo_scaling.core.network import build_network  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -14,8 +14,8 @@ import numpy as np
 import pandas as pd
 import pyproj
 
-from sumo_scaling.network import Network, load_network, sumo_binary
-from sumo_scaling.routing import findroute_distance_routes
+from sumo_scaling.core.network import Network, load_network, sumo_binary
+from sumo_scaling.core.routing import findroute_distance_routes
 
 UTM18 = "+proj=utm +zone=18 +ellps=WGS84 +datum=WGS84 +units=m +no_defs"
 ORIGIN_LONLAT = (-73.99, 40.74)

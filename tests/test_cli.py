@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from synthetic import make_trips
 
-from sumo_scaling.network import load_network, sumo_binary
+from sumo_scaling.core.network import load_network, sumo_binary
 
 SUMMARY_KEYS = {
     "n_trips_read",

@@ -3,9 +3,11 @@ import pytest
 import scipy.sparse as sp
 from synthetic import make_trips
 
-from sumo_scaling.calibrate import CalibrationConfig, calibrate
-from sumo_scaling.fitting import Fit, fill, fit_edges, upper_bounds
-from sumo_scaling.network import load_network
+from sumo_scaling.calibration.config import CalibrationConfig
+from sumo_scaling.calibration.methods import Fit, fill, fit_edges
+from sumo_scaling.calibration.pipeline import calibrate
+from sumo_scaling.calibration.problem import EdgeTerms, upper_bounds
+from sumo_scaling.core.network import load_network
 
 
 def _calibrate(grid_net, tmp_path, factor, n, folds=0, seed=0, noise=0.0, **kw):
@@ -75,11 +77,15 @@ def test_fill_rules_hand_checked():
         np.array([2.0, 4.0, np.nan, np.nan, np.nan, np.nan]),
         np.array([True, True, False, False, False, False]),
     )
-    out = fill(fit, cells, np.full(6, 100.0))
+
+    def terms(upper):
+        return EdgeTerms(np.ones(6), np.asarray(upper, float), cells)
+
+    out = fill(fit, terms(np.full(6, 100.0)))
     np.testing.assert_allclose(out.factor, [2.0, 4.0, 3.0, 3.5, 3.0, 4.0])
     np.testing.assert_array_equal(out.observed, fit.observed)
     # the upper bound applies to filled edges too
-    capped = fill(fit, cells, np.array([100, 100, 2.5, 100, 100, 100.0]))
+    capped = fill(fit, terms([100, 100, 2.5, 100, 100, 100]))
     assert capped.factor[2] == 2.5
 
 
@@ -92,10 +98,10 @@ def test_solvers_agree_on_the_objective(method, solvers):
     a.data[:] = 1.0
     free = rng.uniform(5, 20, 40)
     t = a @ (free * rng.uniform(1, 3, 40)) + rng.normal(0, 2, 60)
-    upper = np.full(40, 5.0)
+    edges = EdgeTerms(free, np.full(40, 5.0), sp.identity(40, format="csr"))
     losses = []
     for s in solvers:
-        x = fit_edges(method, a, t, free, upper, s).factor
+        x = fit_edges(method, a, t, edges, s).factor
         r = a @ (np.nan_to_num(x, nan=1.0) * free) - t
         losses.append(np.sum(r**2) if method == "ssm" else np.sum(np.abs(r)))
     np.testing.assert_allclose(losses[0], losses[1], rtol=1e-4)

@@ -3,8 +3,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from sumo_scaling.errors import InputError
-from sumo_scaling.network import build_network, load_network, sumo_binary
+from sumo_scaling.core.errors import InputError
+from sumo_scaling.core.network import build_network, load_network, sumo_binary
 
 
 def test_build_west_oakland_and_cache(root, tmp_path):
@@ -39,13 +39,19 @@ def test_lonlat_round_trip(midtown_net):
     assert np.all((x > x0) & (x < x1) & (y > y0) & (y < y1))
 
 
-def test_edge_cells_cover_shapes(grid_net):
+def test_edge_cells_are_the_cells_its_shape_crosses(grid_net):
     net = load_network(grid_net)
     cells, ij = net.edge_cells(250.0)
     # a 200 m block edge lies in one or two 250 m cells, never none
     per_edge = np.asarray(cells.sum(axis=1)).ravel()
     assert per_edge.min() >= 1 and per_edge.max() <= 3
-    assert cells.shape == (net.n_edges, len(ij))
+    for e in range(net.n_edges):
+        shape = net.shape_xy[net.shape_start[e] : net.shape_start[e + 1]]
+        got = {tuple(ij[c]) for c in cells[e].indices}
+        ends = {tuple(np.floor(p / 250.0).astype(int)) for p in shape[[0, -1]]}
+        assert ends <= got, e  # both ends' cells
+        lo, hi = np.floor(shape.min(axis=0) / 250.0), np.floor(shape.max(axis=0) / 250.0)
+        assert all((lo <= c).all() and (c <= hi).all() for c in map(np.array, got)), e
 
 
 def test_network_without_projection_is_rejected(tmp_path):

@@ -1,9 +1,9 @@
 import numpy as np
 from synthetic import make_trips, shortest_routes
 
-from sumo_scaling.matching import Candidates, EdgeMatcher
-from sumo_scaling.network import load_network
-from sumo_scaling.routing import Router
+from sumo_scaling.core.matching import Candidates, EdgeMatcher
+from sumo_scaling.core.network import load_network
+from sumo_scaling.core.routing import Router
 
 
 def _single(edges, pos):

@@ -4,18 +4,12 @@ import numpy as np
 import pytest
 from synthetic import geo_grid, make_trips
 
-from sumo_scaling.calibrate import CalibrationConfig, calibrate
-from sumo_scaling.fitting import (
-    RsmOptions,
-    average_by_key,
-    choose_strength,
-    fill,
-    fit_edges,
-    fit_rsm,
-    inner_scores,
-    upper_bounds,
-)
-from sumo_scaling.network import load_network
+from sumo_scaling.calibration.config import CalibrationConfig
+from sumo_scaling.calibration.methods import fill, fit_edges
+from sumo_scaling.calibration.pipeline import calibrate
+from sumo_scaling.calibration.problem import EdgeTerms, FitProblem
+from sumo_scaling.calibration.rsm import RsmOptions, choose_strength, fit_rsm, inner_scores
+from sumo_scaling.core.network import load_network
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +48,8 @@ def _period(grid_file, n, noise, seed, factor=None):
     net = load_network(grid_file)
     true = _smooth_factors(net) if factor is None else factor
     trips, _ = make_trips(grid_file, true, n, seed=seed, noise_sd=noise)
-    from sumo_scaling.matching import EdgeMatcher
-    from sumo_scaling.routing import Router
+    from sumo_scaling.core.matching import EdgeMatcher
+    from sumo_scaling.core.routing import Router
 
     m = EdgeMatcher(net)
     px, py = net.lonlat_to_xy(trips.pickup_longitude, trips.pickup_latitude)
@@ -67,21 +61,18 @@ def _period(grid_file, n, noise, seed, factor=None):
     a = routes.matrix(net.n_edges)
     t = trips.true_duration_s.to_numpy()
     key = routes.origin * net.n_edges + routes.destination
-    return net, a, t, key, true
+    return net, FitProblem(a, t, key, EdgeTerms.of(net, 1.609, 400.0))
 
 
 def test_strength_vanishes_with_plentiful_exact_trips(grid_net):
     net = load_network(grid_net)
     true = np.random.default_rng(7).uniform(1.0, 3.0, net.n_edges)
-    net, a, t, key, _ = _period(grid_net, 900, 0.0, 1, factor=true)
-    cells, _ = net.edge_cells(400.0)
-    upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
-    free = net.free_flow_time_s
-    strength = choose_strength(a, t, key, free, upper, cells, length_m=net.length_m)
+    net, problem = _period(grid_net, 900, 0.0, 1, factor=true)
+    strength = choose_strength(problem)
     assert strength == 0.0
-    a_avg, t_avg = average_by_key(a, t, key)
-    rsm = fit_rsm(a_avg, t_avg, free, upper, cells, strength, length_m=net.length_m)
-    ssm = fit_edges("ssm", a_avg, t_avg, free, upper)
+    a_avg, t_avg = problem.averaged()
+    rsm = fit_rsm(a_avg, t_avg, problem.edges, strength)
+    ssm = fit_edges("ssm", a_avg, t_avg, problem.edges)
     np.testing.assert_allclose(rsm.factor[rsm.observed], ssm.factor[ssm.observed], rtol=1e-4)
 
 
@@ -94,20 +85,16 @@ def test_strength_walk_stops_only_where_no_stronger_strength_can_win(grid_net, b
         (big_grid, 15, 0.3, None, [0.0, 10.0, 100.0, 1000.0]),
     )
     for grid_file, n, noise, factor, walked in cases:
-        net, a, t, key, _ = _period(grid_file, n, noise, 5, factor)
-        cells, _ = net.edge_cells(400.0)
-        args = (a, t, key, net.free_flow_time_s, upper_bounds(net.speed_mps, 1.609 / 3.6), cells)
+        _, problem = _period(grid_file, n, noise, 5, factor)
         whole = RsmOptions(stop_errors=np.inf)
-        scores, _ = inner_scores(*args, RsmOptions(), net.length_m)
-        all_scores, _ = inner_scores(*args, whole, net.length_m)
+        scores, _ = inner_scores(problem, RsmOptions())
+        all_scores, _ = inner_scores(problem, whole)
         assert list(scores) == walked, (n, scores)
         assert all(scores[s] == all_scores[s] for s in scores)
         # the strengths skipped score clearly worse than the best, and the choice is the same
         skipped = [all_scores[s] for s in all_scores if s not in scores]
         assert all(v > 1.3 * min(scores.values()) for v in skipped), (scores, all_scores)
-        assert choose_strength(*args, RsmOptions(), net.length_m) == choose_strength(
-            *args, whole, net.length_m
-        )
+        assert choose_strength(problem, RsmOptions()) == choose_strength(problem, whole)
 
 
 def test_strength_grows_and_speeds_approach_cell_means_when_data_are_scarce(big_grid):
@@ -115,25 +102,19 @@ def test_strength_grows_and_speeds_approach_cell_means_when_data_are_scarce(big_
     for n, noise in ((15, 0.3), (300, 0.05)):
         chosen[n] = []
         for seed in (5, 6, 7, 8):
-            net, a, t, key, _ = _period(big_grid, n, noise, seed)
-            cells, _ = net.edge_cells(400.0)
-            upper = upper_bounds(net.speed_mps, 1.609 / 3.6)
-            free = net.free_flow_time_s
-            chosen[n].append(
-                choose_strength(a, t, key, free, upper, cells, RsmOptions(), net.length_m)
-            )
+            _, problem = _period(big_grid, n, noise, seed)
+            chosen[n].append(choose_strength(problem, RsmOptions()))
     # scarce, noisy periods get (on average) a much stronger pull toward the cells
     assert np.median(chosen[15]) >= 30.0
     assert np.median(chosen[15]) > 3 * np.median(chosen[300])
 
-    net, a, t, key, _ = _period(big_grid, 15, 0.3, 5)
-    a_avg, t_avg = average_by_key(a, t, key)
+    net, problem = _period(big_grid, 15, 0.3, 5)
+    a_avg, t_avg = problem.averaged()
+    edges, cells, free = problem.edges, problem.edges.cells, problem.edges.free_time_s
 
     def spread_within_cells(strength):
         """Mean deviation of the observed edges' paces (s/m) from their cell's mean pace."""
-        fit = fill(
-            fit_rsm(a_avg, t_avg, free, upper, cells, strength, length_m=net.length_m), cells, upper
-        )
+        fit = fill(fit_rsm(a_avg, t_avg, edges, strength), edges)
         single = np.asarray(cells.sum(axis=1)).ravel() == 1
         cell_of = cells.indices[cells.indptr[:-1]]
         ok = fit.observed & single

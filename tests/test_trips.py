@@ -5,10 +5,11 @@ import pandas as pd
 import pytest
 from synthetic import make_trips
 
-from sumo_scaling.calibrate import CalibrationConfig, calibrate
-from sumo_scaling.errors import InputError
-from sumo_scaling.network import load_network
-from sumo_scaling.trips import read_trips
+from sumo_scaling.calibration.config import CalibrationConfig
+from sumo_scaling.calibration.pipeline import calibrate
+from sumo_scaling.core.errors import InputError
+from sumo_scaling.core.network import load_network
+from sumo_scaling.core.trips import read_trips
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +150,7 @@ def test_bad_files_give_clear_errors(good, tmp_path):
 
 
 def test_malformed_boundary_is_one_clear_error(tmp_path):
-    from sumo_scaling.trips import load_boundary
+    from sumo_scaling.core.geojson import load_boundary
 
     bad = tmp_path / "b.geojson"
     bad.write_text('{"type": "Feature", "geometry": {"type": "MultiPolygon"}}')

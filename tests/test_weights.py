@@ -6,9 +6,11 @@ import pandas as pd
 import pytest
 from synthetic import make_trips
 
-from sumo_scaling.calibrate import CalibrationConfig, calibrate, write_outputs
-from sumo_scaling.network import load_network, sumo_binary
-from sumo_scaling.weights import read_weight_file
+from sumo_scaling.calibration.config import CalibrationConfig
+from sumo_scaling.calibration.outputs import write_outputs
+from sumo_scaling.calibration.pipeline import calibrate
+from sumo_scaling.core.network import load_network, sumo_binary
+from sumo_scaling.core.weights import read_weight_file
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +142,7 @@ def test_rerun_gives_identical_bytes(grid_net, slow_east, tmp_path):
         assert (tmp_path / "again" / name).read_bytes() == (tmp_path / "again2" / name).read_bytes()
 
 
-def test_factor_table_columns(slow_east):
+def test_factor_table_agrees_with_the_weight_file_and_the_network(slow_east):
     cal, d = slow_east
     t = pd.read_parquet(d / "out" / "factors_ssm.parquet")
     assert list(t.columns) == [
@@ -153,7 +155,12 @@ def test_factor_table_columns(slow_east):
         "cells",
     ]
     assert len(t) == cal.network.n_edges * len(cal.begin_s)
-    np.testing.assert_allclose(
-        t.traveltime_s, t.factor * np.tile(cal.network.free_flow_time_s, len(cal.begin_s))
-    )
+    begins, _, times = read_weight_file(d / "out" / "weights_ssm.xml")
+    in_file = [times[list(begins).index(b)][e] for b, e in zip(t.period_begin_s, t.edge_id)]
+    np.testing.assert_allclose(t.traveltime_s, in_file, atol=5e-4)
+    length = dict(zip(cal.network.edge_id, cal.network.length_m))
+    np.testing.assert_allclose(t.speed_kmh / 3.6 * t.traveltime_s, t.edge_id.map(length))
+    # the slow eastern half is four times slower than free flow, where routes observed it
+    east = t.edge_id.isin(cal.network.edge_id[cal.network.centroid_xy[:, 0] > 450])
+    assert t.factor[east & t.observed].median() > 3.0
     assert t.observed.any() and t.cells.str.len().min() > 0

@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from .matching import Candidates
 from .network import Network, sumo_binary
+from .progress import progress_bar
 
 #: Slack of the bounded search: routes longer than 2 x recorded distance + this are not examined
 #: unless no shorter candidate pair exists.
@@ -54,14 +55,9 @@ class Router:
 
     def __init__(self, network: Network):
         self.network = network
-        n = network.n_edges
-        w = network.arc_via_length_m + network.length_m[network.arc_to]
-        self.graph = sp.csr_matrix(
-            (np.maximum(w, 1e-6), (network.arc_from, network.arc_to)), shape=(n, n)
-        )
-        self._into = sp.csr_matrix(  # arcs grouped by their head
-            (np.maximum(w, 1e-6), (network.arc_to, network.arc_from)), shape=(n, n)
-        )
+        w = np.maximum(network.arc_via_length_m + network.length_m[network.arc_to], 1e-6)
+        self.graph = network.edge_graph(w)
+        self._into = network.edge_graph(w, reverse=True)  # arcs grouped by their head
 
     def _cycle(self, dist: np.ndarray, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shortest way from each source edge back onto itself: length and last edge before it."""
@@ -145,34 +141,33 @@ class Router:
         # each Dijkstra block stops there; trips left without a good pair are searched unbounded
         t = target[ti]
         need = np.where(np.isfinite(t), 2 * t + DETOUR_SLACK_M + self.network.length_m[d], np.inf)
-        bar = _bar(progress, 2 * len(np.unique(o)), "route")
-        net = self._pair_distances(o, po, d, pd_, need, block, bar)
-        best, score = _choose(ti, net, t)
-        redo_trip = np.ones(n, bool)
-        good = score[best] <= np.where(np.isfinite(t[best]), t[best] + DETOUR_SLACK_M, np.inf)
-        redo_trip[ti[best[good]]] = False
-        redo = np.flatnonzero(redo_trip[ti] & np.isfinite(need))
-        if len(redo):
-            net[redo] = self._pair_distances(
-                o[redo], po[redo], d[redo], pd_[redo], np.full(len(redo), np.inf), block, None
-            )
+        with progress_bar(progress, "route", " origins", 2 * len(np.unique(o))) as bar:
+            net = self._pair_distances(o, po, d, pd_, need, block, bar)
             best, score = _choose(ti, net, t)
-        best = best[np.isfinite(score[best])]
-        ok = np.zeros(n, bool)
-        ok[ti[best]] = True
-        chosen_o = np.full(n, -1, np.int64)
-        chosen_d = np.full(n, -1, np.int64)
-        chosen_po = np.zeros(n)
-        chosen_pd = np.zeros(n)
-        dist_m = np.full(n, np.nan)
-        chosen_o[ti[best]], chosen_d[ti[best]] = o[best], d[best]
-        chosen_po[ti[best]], chosen_pd[ti[best]] = po[best], pd_[best]
-        dist_m[ti[best]] = net[best]
-        ptr, edges, frac = self._paths(
-            chosen_o, chosen_po, chosen_d, chosen_pd, dist_m, ok, block, bar
-        )
-        if bar is not None:
-            bar.close()
+            redo_trip = np.ones(n, bool)
+            good = score[best] <= np.where(np.isfinite(t[best]), t[best] + DETOUR_SLACK_M, np.inf)
+            redo_trip[ti[best[good]]] = False
+            redo = np.flatnonzero(redo_trip[ti] & np.isfinite(need))
+            if len(redo):
+                unbounded = np.full(len(redo), np.inf)
+                net[redo] = self._pair_distances(
+                    o[redo], po[redo], d[redo], pd_[redo], unbounded, block, None
+                )
+                best, score = _choose(ti, net, t)
+            best = best[np.isfinite(score[best])]
+            ok = np.zeros(n, bool)
+            ok[ti[best]] = True
+            chosen_o = np.full(n, -1, np.int64)
+            chosen_d = np.full(n, -1, np.int64)
+            chosen_po = np.zeros(n)
+            chosen_pd = np.zeros(n)
+            dist_m = np.full(n, np.nan)
+            chosen_o[ti[best]], chosen_d[ti[best]] = o[best], d[best]
+            chosen_po[ti[best]], chosen_pd[ti[best]] = po[best], pd_[best]
+            dist_m[ti[best]] = net[best]
+            ptr, edges, frac = self._paths(
+                chosen_o, chosen_po, chosen_d, chosen_pd, dist_m, ok, block, bar
+            )
         return Routes(ok, chosen_o, chosen_po, chosen_d, chosen_pd, dist_m, ptr, edges, frac)
 
     def _paths(self, o, po, d, pd_, dist_m, ok, block, bar):
@@ -223,11 +218,19 @@ class Router:
         first_i = ptr[:-1][has]
         last_i = ptr[1:][has] - 1
         tid = np.flatnonzero(has)
-        lo_ = length[o[tid]]
-        ld_ = length[d[tid]]
-        frac[first_i] = (lo_ - po[tid]) / lo_
-        frac[last_i] = np.where(first_i == last_i, (pd_[tid] - po[tid]) / lo_, pd_[tid] / ld_)
+        frac[first_i], frac[last_i] = end_fractions(
+            length[o[tid]], length[d[tid]], po[tid], pd_[tid], first_i == last_i
+        )
         return ptr, ed, np.clip(frac, 0.0, 1.0)
+
+
+def end_fractions(
+    first_m: np.ndarray, last_m: np.ndarray, pos_m: np.ndarray, arrival_m: np.ndarray, single
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shares of a route's first and last edge (lengths ``first_m``, ``last_m``) driven from
+    ``pos_m`` on the first to ``arrival_m`` on the last; ``single``: both are one edge."""
+    first = (first_m - pos_m) / first_m
+    return first, np.where(single, (arrival_m - pos_m) / first_m, arrival_m / last_m)
 
 
 def closing_arcs(dist: np.ndarray, arcs: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
@@ -252,10 +255,9 @@ def findroute_distance_routes(
 ) -> list[tuple[list[str], float]]:
     """Shortest-distance routes by libsumo ``simulation.findRoute``, the reference for the Router.
 
-    Every edge, junction lanes included, is given its length as travel time, and SUMO's minor-link
-    and turnaround penalties are off, so findRoute minimises distance. Returns ``(edges, length_m)``
-    per pair (no edges where it finds no route). Starts and closes a libsumo simulation; ``timing``
-    receives ``route_s``, the seconds spent in findRoute alone.
+    SUMO's minor-link and turnaround penalties are off, so findRoute minimises distance (see
+    :func:`findroute_on_length`). Starts and closes a libsumo simulation; ``timing`` receives
+    ``route_s``, the seconds spent in findRoute alone.
     """
     import libsumo
 
@@ -273,18 +275,33 @@ def findroute_distance_routes(
         ]
     )
     try:
-        for e in libsumo.edge.getIDList():
-            libsumo.edge.adaptTraveltime(e, libsumo.lane.getLength(f"{e}_0"))
-        out = []
-        clock = time.perf_counter()
-        for a, b in pairs:
-            r = libsumo.simulation.findRoute(a, b)
-            out.append((list(r.edges), float(r.length)))
-        if timing is not None:
-            timing["route_s"] = time.perf_counter() - clock
-        return out
+        edges = libsumo.edge.getIDList()
+        return findroute_on_length(
+            pairs, edges, [libsumo.lane.getLength(f"{e}_0") for e in edges], timing
+        )
     finally:
         libsumo.close()
+
+
+def findroute_on_length(
+    pairs, edges, length_m, timing: dict | None = None
+) -> list[tuple[list[str], float]]:
+    """Routes by the running libsumo's ``findRoute`` with each of ``edges`` timed at its length.
+
+    Returns ``(edges, length_m)`` per pair of edge ids (no edges where it finds no route).
+    """
+    import libsumo
+
+    for e, length in zip(edges, length_m):
+        libsumo.edge.adaptTraveltime(e, float(length))
+    out = []
+    clock = time.perf_counter()
+    for a, b in pairs:
+        r = libsumo.simulation.findRoute(a, b)
+        out.append((list(r.edges), float(r.length)))
+    if timing is not None:
+        timing["route_s"] = time.perf_counter() - clock
+    return out
 
 
 def _choose(ti: np.ndarray, net: np.ndarray, target: np.ndarray):
@@ -295,14 +312,6 @@ def _choose(ti: np.ndarray, net: np.ndarray, target: np.ndarray):
     first = np.ones(len(order), bool)
     first[1:] = ti[order][1:] != ti[order][:-1]
     return order[first], score
-
-
-def _bar(progress: bool, total: int, desc: str):
-    if not progress:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit=" origins", leave=False)
 
 
 def _tick(bar, n: int) -> None:

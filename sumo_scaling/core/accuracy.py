@@ -1,4 +1,4 @@
-"""Trip-time error statistics (the paper's table) and cross-validation folds."""
+"""Trip-time error statistics: the paper's table of absolute errors."""
 
 from __future__ import annotations
 
@@ -24,15 +24,3 @@ def error_stats(predicted_s: np.ndarray, recorded_s: np.ndarray, exact_s: float 
     out["exact_share"] = round(float(np.mean(err <= exact_s)), 5)
     out["n"] = int(len(err))
     return out
-
-
-def assign_folds(group: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
-    """Fold 0..folds-1 of every item, balanced within each group (period), reproducible by seed."""
-    group = np.asarray(group)
-    rng = np.random.default_rng(seed)
-    order = np.lexsort((rng.random(len(group)), group))
-    rank = np.empty(len(group), np.int64)
-    sorted_g = group[order]
-    start = np.searchsorted(sorted_g, sorted_g, side="left")
-    rank[order] = np.arange(len(group)) - start
-    return rank % max(folds, 1)

@@ -21,6 +21,7 @@ import pyproj
 import scipy.sparse as sp
 
 from .errors import InputError, require_file
+from .progress import status
 
 VCLASS = "passenger"
 
@@ -51,6 +52,7 @@ def build_network(
     net_file: str | Path | None = None,
     config_file: str | Path | None = None,
     force: bool = False,
+    progress: bool = False,
 ) -> Path:
     """Import an OSM file with netconvert, reusing the result while its inputs are unchanged.
 
@@ -65,6 +67,8 @@ def build_network(
         ``netconvert.netccfg`` beside the OSM file if present, else the built-in city options.
     force
         Rebuild even if the cached network matches.
+    progress
+        Say on stderr when netconvert runs (it takes seconds to minutes).
 
     Returns
     -------
@@ -87,6 +91,7 @@ def build_network(
     if not force and net_file.is_file() and key_file.is_file() and key_file.read_text() == key:
         return net_file
     net_file.parent.mkdir(parents=True, exist_ok=True)
+    status(progress, f"netconvert: importing {osm_file.name} into {net_file.name} ...")
     tmp = net_file.with_name(f".{net_file.name}.tmp.net.xml.gz")
     cmd = [
         sumo_binary("netconvert"),
@@ -173,6 +178,12 @@ class Network:
         if not self._index:
             self._index.update({e: i for i, e in enumerate(self.edge_id)})
         return np.array([self._index[e] for e in edge_ids], dtype=np.int64)
+
+    def edge_graph(self, weight: np.ndarray, reverse: bool = False) -> sp.csr_matrix:
+        """The edge graph (edges as nodes, connections as arcs) with one ``weight`` per arc;
+        ``reverse``: every arc turned around (searches toward a destination)."""
+        ends = (self.arc_to, self.arc_from) if reverse else (self.arc_from, self.arc_to)
+        return sp.csr_matrix((weight, ends), shape=(self.n_edges, self.n_edges))
 
     @cached_property
     def transformer(self) -> pyproj.Transformer:

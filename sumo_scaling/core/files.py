@@ -1,4 +1,4 @@
-"""Errors raised for bad user input, and atomic output helpers."""
+"""Atomic, reproducible output files: a temporary file renamed onto the target."""
 
 from __future__ import annotations
 
@@ -7,17 +7,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-
-class InputError(ValueError):
-    """Bad input (file, column, row or parameter); the CLI prints it as one line and exits 2."""
-
-
-def require_file(path: str | os.PathLike, what: str) -> Path:
-    """Return ``path`` as a Path, or raise InputError if it is not an existing file."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{what} not found: {p}")
-    return p
+import pandas as pd
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
@@ -39,3 +29,8 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     return write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def write_table(path: str | os.PathLike, table: pd.DataFrame) -> Path:
+    """Write a DataFrame as Parquet, atomically and reproducibly."""
+    return write_atomic(path, lambda tmp: table.to_parquet(tmp, index=False, compression="zstd"))

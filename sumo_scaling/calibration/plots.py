@@ -7,34 +7,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import write_atomic
+from ..core.figures import figure, save_png
 
 if TYPE_CHECKING:
-    from .calibrate import Calibration
+    from .pipeline import Calibration
 
 #: Upper bounds (seconds) of the absolute-error ranges of the error-range histogram.
 ERROR_RANGES_S = (1, 60, 120, 300, 600, np.inf)
 ERROR_LABELS = ("≤1 s", "1 s–1 min", "1–2 min", "2–5 min", "5–10 min", ">10 min")
-
-
-def _figure(*args, **kw):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt.subplots(*args, **kw)
-
-
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    def write(tmp: Path) -> None:
-        fig.savefig(tmp, format="png", dpi=110, metadata={"Software": None})
-
-    write_atomic(path, write)
-    plt.close(fig)
-    return path
 
 
 def error_shares(error_s: np.ndarray) -> np.ndarray:
@@ -49,7 +29,7 @@ def plot_error_ranges(cal: Calibration, path: Path) -> Path:
     """Grouped bars: share of trips per absolute-error range, per method, in sample and held out."""
     dur = cal.trips.duration_s.to_numpy()
     kinds = ["in_sample"] + (["held_out"] if cal.config.folds else [])
-    fig, axes = _figure(1, len(kinds), figsize=(6.5 * len(kinds), 4.2), squeeze=False)
+    fig, axes = figure(1, len(kinds), figsize=(6.5 * len(kinds), 4.2), squeeze=False)
     methods = list(cal.config.methods)
     width = 0.8 / len(methods)
     for ax, kind in zip(axes[0], kinds):
@@ -67,14 +47,15 @@ def plot_error_ranges(cal: Calibration, path: Path) -> Path:
         ax.legend()
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_distances(cal: Calibration, path: Path) -> Path:
-    """Recorded against network route distance of every used trip."""
+    """Recorded against network route distance of every used trip; the axes end at the 99.5th
+    percentile and the title counts the trips beyond."""
     rec = cal.trips.distance_m.to_numpy() / 1000
     net = cal.trips.network_distance_m.to_numpy() / 1000
-    fig, ax = _figure(figsize=(5.5, 5))
+    fig, ax = figure(figsize=(5.5, 5))
     hb = ax.hexbin(rec, net, gridsize=60, bins="log", mincnt=1, cmap="viridis")
     top = float(np.percentile(np.concatenate([rec, net]), 99.5)) if len(rec) else 1.0
     ax.plot([0, top], [0, top], color="red", lw=1, label="equal")
@@ -83,29 +64,37 @@ def plot_distances(cal: Calibration, path: Path) -> Path:
     ax.set_xlabel("recorded distance [km]")
     ax.set_ylabel("network route distance [km]")
     off = np.abs(net - rec)
-    ax.set_title(f"within 250 m: {np.mean(off <= 0.25):.1%}, within 1 km: {np.mean(off <= 1):.1%}")
+    beyond = int(((rec > top) | (net > top)).sum())
+    ax.set_title(
+        f"within 250 m: {np.mean(off <= 0.25):.1%}, within 1 km: {np.mean(off <= 1):.1%}\n"
+        f"{len(rec)} trips, {beyond} beyond {top:.1f} km not shown",
+        fontsize=10,
+    )
     fig.colorbar(hb, ax=ax, label="trips")
     ax.legend(loc="upper left")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_period_map(cal: Calibration, method: str, period: int, path: Path) -> Path:
     """Four maps of one period: free-flow speed, observed edges, factors and scaled speed."""
     from matplotlib.collections import LineCollection
+    from matplotlib.colors import ListedColormap
+    from matplotlib.lines import Line2D
 
     net = cal.network
     segs = [net.shape_xy[a:b] for a, b in zip(net.shape_start[:-1], net.shape_start[1:])]
     free_kmh = net.speed_mps * 3.6
     x = cal.factors[method][period]
     obs = cal.observed[period]
+    two = ListedColormap(["#c8c8c8", "#d62728"])
     panels = [
         ("free-flow speed [km/h]", free_kmh, "viridis", None),
-        ("observed edges", obs.astype(float), "coolwarm", (0, 1)),
+        ("observed edges", obs.astype(float), two, (0, 1)),
         (f"{method.upper()} factor", x, "magma_r", (1, float(np.percentile(x, 98)))),
         (f"{method.upper()} speed [km/h]", free_kmh / x, "viridis", None),
     ]
-    fig, axes = _figure(1, 4, figsize=(16, 7.5))
+    fig, axes = figure(1, 4, figsize=(16, 7.5))
     for ax, (title, values, cmap, lim) in zip(axes, panels):
         lc = LineCollection(segs, array=values, cmap=cmap, linewidths=0.8)
         if lim is not None:
@@ -116,42 +105,27 @@ def plot_period_map(cal: Calibration, method: str, period: int, path: Path) -> P
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(title)
-        fig.colorbar(lc, ax=ax, shrink=0.6)
+        if cmap is two:
+            handles = [Line2D([], [], color=c, lw=2) for c in two.colors[::-1]]
+            labels = [f"used by a route ({int(obs.sum())})", f"filled ({int((~obs).sum())})"]
+            ax.legend(handles, labels, loc="lower right", fontsize=8)
+        else:
+            fig.colorbar(lc, ax=ax, shrink=0.6)
     h, m = divmod(int(cal.begin_s[period]) // 60, 60)
-    fig.suptitle(f"period beginning {h:02d}:{m:02d} ({int(obs.sum())} observed edges)")
+    fig.suptitle(f"{method.upper()}, period beginning {h:02d}:{m:02d}")
     fig.tight_layout(rect=(0, 0, 1, 0.95))
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_all(cal: Calibration, out: Path) -> dict[str, Path]:
-    """All figures of a calibration; the map shows the period with the most trips."""
+    """All figures of a calibration; one map per method, of the period with the most trips."""
     written = {
         "plot_errors": plot_error_ranges(cal, out / "error_ranges.png"),
         "plot_distances": plot_distances(cal, out / "distances.png"),
     }
     busiest = int(np.bincount(cal.trips.period.to_numpy()).argmax())
-    method = next(
-        (m for m in ("ssm", "asm", "mfm") if m in cal.config.methods), cal.config.methods[0]
-    )
-    written["plot_map"] = plot_period_map(cal, method, busiest, out / f"map_{method}.png")
+    for method in cal.config.methods:
+        written[f"plot_map_{method}"] = plot_period_map(
+            cal, method, busiest, out / f"map_{method}.png"
+        )
     return written
-
-
-def plot_fleet_sweep(table, path: Path) -> Path:
-    """Served share, profit and waiting time against fleet size, one line per network (Fig. 5)."""
-    fig, axes = _figure(1, 3, figsize=(13, 3.8))
-    panels = (
-        ("served_share", "served requests [-]"),
-        ("profit_usd", "profit [$]"),
-        ("wait_median_s", "median waiting time [s]"),
-    )
-    for ax, (col, label) in zip(axes, panels):
-        for name, rows in table.groupby("network", sort=False):
-            rows = rows.sort_values("fleet")
-            ax.plot(rows.fleet, rows[col], marker="o", label=name)
-        ax.set_xlabel("fleet size [vehicles]")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[0].legend(title="network")
-    fig.tight_layout()
-    return _save(fig, path)

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .errors import InputError, write_atomic
-from .trips import TLC_2016_COLUMNS
+from ..core.errors import InputError
+from ..core.files import write_atomic
+from ..core.trips import TLC_2016_COLUMNS
 
 EARTH_M_PER_DEG = 111_320.0
 

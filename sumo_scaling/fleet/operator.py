@@ -12,13 +12,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from .network import Network
-from .routing import closing_arcs
-from .trips import inside_rings
+from ..core.geojson import inside_rings
+from ..core.network import Network
+from ..core.routing import closing_arcs
 
 #: Shortest edge a taxi waits on: room for a pickup and a drop-off stop more than a vehicle apart.
 MIN_WAIT_EDGE_M = 20.0
@@ -39,14 +38,15 @@ class OperatorParams:
     cost_per_km: float = 0.25
     cost_per_vehicle_day: float = 25.0
 
+    def profit(self, served, occupied_km, driven_km, vehicle_days: float = 0.0):
+        """ζ·served + f_D·km with customer − c_D·km driven − c_F·vehicle-days (the paper's)."""
+        fares = self.fare_per_request * served + self.fare_per_km * occupied_km
+        return fares - self.cost_per_km * driven_km - self.cost_per_vehicle_day * vehicle_days
+
     def pair_profit(self, od_m: np.ndarray, pickup_m: np.ndarray) -> np.ndarray:
-        """ζ + f_D·d_od − c_D·(d_pickup + d_od) of serving a request."""
+        """What serving one request adds: ζ + f_D·d_od − c_D·(d_pickup + d_od)."""
         od_km, pickup_km = od_m / 1000.0, pickup_m / 1000.0
-        return (
-            self.fare_per_request
-            + self.fare_per_km * od_km
-            - self.cost_per_km * (pickup_km + od_km)
-        )
+        return self.profit(1, od_km, pickup_km + od_km)
 
 
 @dataclass(frozen=True)
@@ -76,8 +76,8 @@ class FleetController:
         Side of the rebalancing regions (the calibration's grid cells).
     zones
         Rebalancing regions given as polygons instead (rings in lon/lat per zone, see
-        :func:`sumo_scaling.trips.load_zones`); an edge belongs to the first zone containing its
-        centre, and taxis outside every zone are not rebalanced.
+        :func:`sumo_scaling.core.geojson.load_zones`); an edge belongs to the first zone
+        containing its centre, and taxis outside every zone are not rebalanced.
     max_candidates
         Vehicles considered per request: those that can reach it first (0: all in time).
     """
@@ -99,9 +99,7 @@ class FleetController:
         order = np.lexsort((self._arc_to, self._arc_from))
         self._arc_key = (self._arc_from * n + self._arc_to)[order]
         self._arc_via = network.arc_via_length_m[order]
-        graph = sp.csr_matrix(
-            (np.ones(len(self._arc_from)), (self._arc_from, self._arc_to)), (n, n)
-        )
+        graph = network.edge_graph(np.ones(len(self._arc_from)))
         _, label = connected_components(graph, directed=True, connection="strong")
         self.served_edge = label == np.bincount(label).argmax()
         self.served_edge &= network.length_m > 1.0
@@ -145,8 +143,7 @@ class FleetController:
         self.traveltime_s = np.asarray(traveltime_s, float)
         pace = self.traveltime_s / net.length_m
         w = np.maximum(self._arc_len * pace[self._arc_to], 1e-3)
-        n = net.n_edges
-        self._reverse = sp.csr_matrix((w, (self._arc_to, self._arc_from)), shape=(n, n))
+        self._reverse = net.edge_graph(w, reverse=True)
         self._forward = self._reverse.T.tocsr()
 
     def _arc_via_m(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:

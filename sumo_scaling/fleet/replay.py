@@ -10,39 +10,28 @@ contain; :func:`speed_correction` finds the factor on edge speeds that removes i
 from __future__ import annotations
 
 import tempfile
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
-from .evaluation import error_stats
-from .network import Network
-from .simulation import SimulationConfig, TravelTimes, apply_traveltimes, start_sumo
+from ..core.accuracy import error_stats
+from ..core.errors import InputError
+from ..core.network import Network
+from ..core.routing import end_fractions, findroute_on_length
+from ..core.tripinfo import read_tripinfo
+from ..core.weights import TravelTimes
+from .simulation import SimulationConfig
+from .sumo import apply_traveltimes, start_sumo
 
 DRAIN_S = 3600.0
 
 
-def _routes(network: Network, requests: pd.DataFrame) -> list[tuple[str, ...]]:
-    """Shortest-distance routes by findRoute (edge travel time = length, no penalties)."""
-    import libsumo
-
-    for e, length in zip(network.edge_id, network.length_m):
-        libsumo.edge.adaptTraveltime(e, float(length))
-    ids = network.edge_id
-    return [
-        tuple(libsumo.simulation.findRoute(ids[o], ids[d]).edges)
-        for o, d in zip(requests.origin, requests.destination)
-    ]
-
-
-def _path_time_s(network, route, po, pd_, tt) -> float:
+def _path_time_s(network: Network, route, pos_m: float, arrival_m: float, tt) -> float:
     idx = network.index(route)
     frac = np.ones(len(idx))
     length = network.length_m[idx]
-    frac[0] = (length[0] - po) / length[0]
-    frac[-1] = (pd_ / length[-1]) if len(idx) > 1 else (pd_ - po) / length[0]
+    frac[0], frac[-1] = end_fractions(length[0], length[-1], pos_m, arrival_m, len(idx) == 1)
     return float(np.sum(np.clip(frac, 0, 1) * tt[idx]))
 
 
@@ -78,7 +67,10 @@ def replay(
         start_sumo(network, work, config, tripinfo)
         try:
             if routes is None:
-                routes = _routes(network, sel)
+                ids = network.edge_id
+                pairs = [(ids[o], ids[d]) for o, d in zip(sel.origin, sel.destination)]
+                found = findroute_on_length(pairs, ids, network.length_m)
+                routes = [tuple(edges) for edges, _ in found]
             apply_traveltimes(network, tt, speed_correction)
             calibrated = np.full(len(sel), np.nan)
             for i, route in enumerate(routes):
@@ -103,11 +95,9 @@ def replay(
                 libsumo.simulationStep(t)
         finally:
             libsumo.close()
-        simulated = {}
-        for _, el in ET.iterparse(tripinfo, events=("end",)):
-            if el.tag == "tripinfo" and float(el.get("arrival", -1)) >= 0:
-                simulated[el.get("id").removeprefix("replay:")] = float(el.get("duration"))
-            el.clear()
+        vehicles, _ = read_tripinfo(tripinfo)
+        arrived = vehicles[vehicles.arrival_s >= 0]
+        simulated = dict(zip(arrived.vehicle.str.removeprefix("replay:"), arrived.duration_s))
     trips = pd.DataFrame(
         {
             "request_id": sel.request_id,

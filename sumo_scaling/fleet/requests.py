@@ -10,33 +10,34 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
-from .calibrate import CalibrationConfig, place_trips
+from ..core.clock import seconds_of_day
+from ..core.errors import InputError
+from ..core.network import Network
+from ..core.placement import PlacementOptions, place_trips
+from ..core.trips import TripFilter, read_trips
 from .demand import scale_demand
-from .errors import InputError
-from .network import Network
-from .periods import DAY_S, assign_periods
-from .trips import TripFilter, read_trips
 
 
 def build_requests(
     network: Network,
     trip_files: str | Path | Sequence[str | Path],
     begin_s: float = 0.0,
-    end_s: float = DAY_S,
+    end_s: float = np.inf,
     pool: str = "none",
     demand_scale: float = 1.0,
     seed: int = 0,
     boundary: str | Path | None = None,
     columns: Mapping[str, str] | None = None,
     trip_filter: TripFilter = TripFilter(),
+    placement: PlacementOptions = PlacementOptions(),
     progress: bool = False,
 ) -> tuple[pd.DataFrame, sp.csr_matrix, Counter]:
     """Requests of the simulated day, sorted by request time.
 
-    Trips are cleaned as for calibration, placed on the day by pickup time (``pool`` as in
+    Trips are cleaned by ``trip_filter``, placed on the day by pickup time (``pool`` as in
     calibration: ``weekdays``/``all`` fold days onto one by time of day), kept if requested in
-    ``[begin_s, end_s)``, scaled by ``demand_scale`` (:func:`sumo_scaling.demand.scale_demand`),
-    then matched and routed on the shortest-distance path.
+    ``[begin_s, end_s)``, scaled by ``demand_scale`` (:func:`.demand.scale_demand`), then matched
+    by ``placement`` and routed on the shortest-distance path, as the calibration places trips.
 
     Returns
     -------
@@ -50,7 +51,7 @@ def build_requests(
     trips, dropped = read_trips(
         trip_files, network, boundary, columns, trip_filter, progress=progress
     )
-    _, second, _ = assign_periods(trips.pickup_time.to_numpy(), 1.0 / 60.0, pool)
+    second, _ = seconds_of_day(trips.pickup_time.to_numpy(), pool)
     trips["request_time_s"] = second.astype(float)
     window = (second >= max(begin_s, 0.0)) & (second < end_s)  # -1: not a pooled day
     dropped["outside_simulated_time"] = int((~window).sum())
@@ -58,7 +59,8 @@ def build_requests(
     trips = scale_demand(trips, demand_scale, begin_s, end_s, seed=seed)
     if trips.empty:
         raise InputError(f"no trips of {trip_files} fall between {begin_s} s and {end_s} s")
-    trips, a, _, _ = place_trips(network, trips, CalibrationConfig(), dropped, {}, progress)
+    placed = place_trips(network, trips, dropped, placement, trip_filter, progress)
+    trips, a = placed.trips, placed.route_matrix
     order = np.argsort(trips.request_time_s.to_numpy(), kind="stable")
     trips, a = trips.iloc[order].reset_index(drop=True), a[order]
     requests = pd.DataFrame(
@@ -74,3 +76,9 @@ def build_requests(
         }
     )
     return requests, a.tocsr(), dropped
+
+
+def request_span(requests: pd.DataFrame, drain_s: float) -> tuple[float, float]:
+    """The whole minutes from the first request to ``drain_s`` after the last."""
+    t = requests.request_time_s.to_numpy()
+    return float(np.floor(t.min() / 60) * 60), float(np.ceil((t.max() + drain_s) / 60) * 60)

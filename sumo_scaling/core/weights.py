@@ -1,15 +1,18 @@
-"""Write factors as SUMO edgeData weight files and Parquet tables, and read weight files back."""
+"""SUMO edgeData weight files (``--weight-files`` of sumo and duarouter): written from travel
+times per period, read back onto a network as :class:`TravelTimes`."""
 
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
-import pandas as pd
 
-from .errors import InputError, require_file, write_atomic
+from .errors import InputError, require_file
+from .files import write_atomic
+from .network import Network
 
 
 def write_weight_file(
@@ -50,11 +53,6 @@ def write_weight_file(
     return write_atomic(path, write)
 
 
-def write_table(path: str | Path, table: pd.DataFrame) -> Path:
-    """Write a DataFrame as Parquet, atomically and reproducibly."""
-    return write_atomic(path, lambda tmp: table.to_parquet(tmp, index=False, compression="zstd"))
-
-
 def read_weight_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict[str, float]]]:
     """Intervals of an edgeData file: begins, ends and per interval edge id -> traveltime."""
     path = require_file(path, "weight file")
@@ -79,7 +77,9 @@ def read_weight_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dic
     return np.array(begins), np.array(ends), times
 
 
-def traveltime_matrix(path: str | Path, network) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def traveltime_matrix(
+    path: str | Path, network: Network
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A weight file's intervals on a network: begins, ends and (intervals x edges) seconds.
 
     Edges the file does not list keep their free-flow time.
@@ -95,3 +95,43 @@ def traveltime_matrix(path: str | Path, network) -> tuple[np.ndarray, np.ndarray
     if not np.all(np.isfinite(tt)) or np.any(tt <= 0):
         raise InputError(f"{path}: travel times must be positive numbers")
     return begins, ends, tt
+
+
+@dataclass(frozen=True)
+class TravelTimes:
+    """Edge travel times per interval (``traveltime_s``: intervals x edges); outside every
+    interval, free flow."""
+
+    name: str
+    begin_s: np.ndarray
+    end_s: np.ndarray
+    traveltime_s: np.ndarray
+
+    @classmethod
+    def free_flow(cls, network: Network) -> TravelTimes:
+        return cls("free", np.zeros(0), np.zeros(0), np.zeros((0, network.n_edges)))
+
+    @classmethod
+    def from_weight_file(
+        cls, path: str | Path, network: Network, name: str | None = None
+    ) -> TravelTimes:
+        begins, ends, tt = traveltime_matrix(path, network)
+        return cls(name or Path(path).stem.removeprefix("weights_"), begins, ends, tt)
+
+    def interval(self, t: float) -> int:
+        """Index of the interval containing ``t`` (-1: none, free flow)."""
+        hit = np.flatnonzero((self.begin_s <= t) & (t < self.end_s))
+        return int(hit[0]) if len(hit) else -1
+
+    def at(self, t: float, network: Network) -> np.ndarray:
+        i = self.interval(t)
+        return network.free_flow_time_s if i < 0 else self.traveltime_s[i]
+
+    def changes(self, begin: float, end: float) -> list[float]:
+        """Times in ``(begin, end)`` where the interval changes."""
+        edges = np.concatenate([self.begin_s, self.end_s])
+        return sorted({float(t) for t in edges if begin < t < end})
+
+    def least(self, begin: float, end: float, network: Network) -> np.ndarray:
+        """Every edge's least travel time in ``[begin, end)``."""
+        return np.min([self.at(t, network) for t in [begin, *self.changes(begin, end)]], axis=0)

@@ -5,13 +5,12 @@ Every dropped row is counted under one reason, the first that applies, in this o
 ``zero_coordinates``, ``invalid_local_time``, ``dropoff_not_after_pickup``, ``speed_out_of_range``
 (recorded distance / duration outside the speed range), ``outside_network_area``,
 ``outside_boundary``. Matching and routing add ``unmatched``, ``unroutable`` and
-``path_speed_above_max`` (see :mod:`sumo_scaling.matching` and :mod:`sumo_scaling.routing`).
+``path_speed_above_max`` (see :mod:`sumo_scaling.core.placement`).
 """
 
 from __future__ import annotations
 
 import csv
-import json
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -22,10 +21,11 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-from matplotlib.path import Path as MplPath
 
 from .errors import InputError, require_file
+from .geojson import inside_rings, load_boundary
 from .network import Network
+from .progress import progress_bar
 
 MPH_TO_MPS = 0.44704
 MILE_M = 1609.344
@@ -61,68 +61,6 @@ class TripFilter:
     max_path_speed_mph: float = 55.0
     timezone: str = "America/New_York"
     area_margin_m: float = 500.0
-
-
-def _geojson_polygons(path: str | Path, what: str) -> tuple[Path, list[list[np.ndarray]]]:
-    """The rings of each top-level feature (or of the whole document) of a GeoJSON file."""
-    path = require_file(path, what)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path} is not valid GeoJSON: {exc}") from None
-    try:
-        is_collection = doc.get("type") == "FeatureCollection"
-        parts = [_rings(f) for f in (doc.get("features", []) if is_collection else [doc])]
-    except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:
-        missing = "missing " if isinstance(exc, KeyError) else ""
-        raise InputError(f"{path}: malformed GeoJSON polygon ({missing}{exc})") from None
-    if not any(parts):
-        raise InputError(f"{path} holds no Polygon or MultiPolygon")
-    return path, parts
-
-
-def _rings(obj: Mapping) -> list[np.ndarray]:
-    """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON object."""
-    kind = obj.get("type")
-    if kind == "FeatureCollection":
-        return [r for f in obj.get("features", []) for r in _rings(f)]
-    if kind == "Feature":
-        return _rings(obj.get("geometry") or {})
-    if kind == "GeometryCollection":
-        return [r for g in obj.get("geometries", []) for r in _rings(g)]
-    if kind == "Polygon":
-        return [_ring(r) for r in obj["coordinates"]]
-    if kind == "MultiPolygon":
-        return [_ring(r) for poly in obj["coordinates"] for r in poly]
-    return []
-
-
-def _ring(coordinates) -> np.ndarray:
-    ring = np.asarray(coordinates, float)
-    if ring.ndim != 2 or ring.shape[1] < 2:
-        raise ValueError(f"a ring must be a list of [lon, lat] positions, got shape {ring.shape}")
-    return ring[:, :2]
-
-
-def load_boundary(path: str | Path) -> list[np.ndarray]:
-    """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON file."""
-    _, parts = _geojson_polygons(path, "boundary file")
-    return [r for rings in parts for r in rings]
-
-
-def load_zones(path: str | Path) -> list[list[np.ndarray]]:
-    """One list of rings per zone: each Feature (with a polygon) of a GeoJSON file is a zone."""
-    _, parts = _geojson_polygons(path, "zones file")
-    return [rings for rings in parts if rings]
-
-
-def inside_rings(rings: Sequence[np.ndarray], lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
-    """Even-odd point-in-polygon test over all rings (holes and islands alike)."""
-    pts = np.column_stack([lon, lat])
-    inside = np.zeros(len(pts), bool)
-    for ring in rings:
-        inside ^= MplPath(ring).contains_points(pts)
-    return inside
 
 
 def _csv_header(path: Path) -> list[str]:
@@ -324,29 +262,22 @@ def read_trips(
     dropped: Counter = Counter({r: 0 for r in REASONS_READ})
     parts: list[pd.DataFrame] = []
     n_read = 0
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(desc="read trips", unit=" rows", leave=False)
-    for k, path in enumerate(paths):
-        path = require_file(path, "trip file")
-        needed = list(dict.fromkeys(mapping.values()))
-        row0 = 0
-        for batch in _batches(path, needed, block_bytes, dropped):
-            raw = batch.to_pandas()
-            df = pd.DataFrame({field: raw[col] for field, col in mapping.items()})
-            df["source_row"] = k * 10**10 + row0 + np.arange(len(df), dtype=np.int64)
-            row0 += len(df)
-            parts.append(_clean_chunk(df, network, rings, trip_filter, dropped))
-            if bar is not None:
+    with progress_bar(progress, "read trips", " rows") as bar:
+        for k, path in enumerate(paths):
+            path = require_file(path, "trip file")
+            needed = list(dict.fromkeys(mapping.values()))
+            row0 = 0
+            for batch in _batches(path, needed, block_bytes, dropped):
+                raw = batch.to_pandas()
+                df = pd.DataFrame({field: raw[col] for field, col in mapping.items()})
+                df["source_row"] = k * 10**10 + row0 + np.arange(len(df), dtype=np.int64)
+                row0 += len(df)
+                parts.append(_clean_chunk(df, network, rings, trip_filter, dropped))
                 bar.update(len(df))
-        if row0 == 0:
-            raise InputError(f"{path} holds no trip rows")
-        n_read += row0
+            if row0 == 0:
+                raise InputError(f"{path} holds no trip rows")
+            n_read += row0
     n_read += dropped["malformed_row"]
-    if bar is not None:
-        bar.close()
     trips = pd.concat(parts, ignore_index=True)
     trips.attrs["n_read"] = n_read
     return trips, dropped

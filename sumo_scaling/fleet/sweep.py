@@ -10,11 +10,12 @@ from pathlib import Path
 import pandas as pd
 import scipy.sparse as sp
 
-from .errors import write_text_atomic
-from .network import Network
+from ..core.files import write_table, write_text_atomic
+from ..core.network import Network
+from ..core.weights import TravelTimes
+from .plots import plot_fleet_sweep
 from .replay import speed_correction
-from .simulation import SimulationConfig, TravelTimes, simulate
-from .weights import write_table
+from .simulation import SimulationConfig, simulate
 
 REPLAY_WINDOW_S = 1800.0
 
@@ -105,7 +106,5 @@ def run_sweep(
     write_table(out / "sweep.parquet", table)
     if replays:
         write_text_atomic(out / "replay.json", json.dumps(replays, indent=2) + "\n")
-    from .plots import plot_fleet_sweep
-
     plot_fleet_sweep(table, out / "fleet_sweep.png")
     return table

@@ -1,0 +1,100 @@
+"""Parameters of a calibration, with the paper's defaults; checked once at the boundary."""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from ..core.errors import InputError
+from ..core.placement import PlacementOptions
+from ..core.trips import TripFilter
+from .periods import validate_period
+from .rsm import RsmOptions
+from .solvers import DEFAULT_SOLVER, SOLVERS
+
+METHODS = ("mfm", "ssm", "asm", "rsm")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Parameters of a calibration (defaults: the paper's).
+
+    ``period_min``: ΔT_scale; ``cell_m``: Δs_cell of the fill (and of RSM's prior);
+    ``min_speed_kmh``: S_min; ``folds``: held-out folds per period (0: none); ``pool``: days
+    folded onto one (``none``, ``weekdays``, ``all``); ``jobs``: fit processes (0: one per core);
+    ``solvers``: method -> solver, others by :data:`DEFAULT_SOLVER`.
+    """
+
+    methods: tuple[str, ...] = METHODS
+    period_min: float = 30.0
+    cell_m: float = 1000.0
+    min_speed_kmh: float = 1.609
+    folds: int = 5
+    pool: str = "none"
+    seed: int = 0
+    jobs: int = 0
+    solvers: Mapping[str, str] = field(default_factory=dict)
+    placement: PlacementOptions = PlacementOptions()
+    rsm: RsmOptions = RsmOptions()
+    trip_filter: TripFilter = TripFilter()
+
+    def solver(self, method: str) -> str:
+        return self.solvers.get(method, DEFAULT_SOLVER[method])
+
+    def validated(self) -> CalibrationConfig:
+        """Check every parameter; raises InputError naming the bad one (RSM's as ``rsm_*``)."""
+        for obj, prefix in ((self, ""), (self.placement, ""), (self.rsm, "rsm_")):
+            _check_numbers(obj, prefix)
+        methods = tuple(m.strip().lower() for m in self.methods if m.strip())
+        bad = [m for m in methods if m not in METHODS]
+        if bad or not methods:
+            raise InputError(
+                f"unknown method(s) {bad or methods}: choose from {', '.join(METHODS)}"
+            )
+        validate_period(self.period_min, self.pool)
+        for name, value in (
+            ("cell_m", self.cell_m),
+            ("min_speed_kmh", self.min_speed_kmh),
+            ("match_radius_m", self.placement.match_radius_m),
+            ("candidates", self.placement.candidates),
+        ):
+            if not value > 0:
+                raise InputError(f"{name} must be positive, got {value}")
+        if self.folds < 0 or self.folds == 1:
+            raise InputError(
+                f"folds must be 0 (no held-out evaluation) or at least 2, got {self.folds}"
+            )
+        rsm = replace(self.rsm, strengths=tuple(self.rsm.strengths))
+        strengths = list(rsm.strengths) + [rsm.strength or 0.0]
+        if not rsm.strengths or any(not (v >= 0) for v in strengths):
+            raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
+        rsm_rules = {
+            "inner_folds": (rsm.inner_folds >= 2, "at least 2"),
+            "inner_rounds": (rsm.inner_rounds >= 1, "at least 1"),
+            "kappa": (rsm.kappa > 0, "positive"),
+            "stop_errors": (rsm.stop_errors > 0, "positive (inf: the whole λ grid)"),
+        }
+        for name, (ok, rule) in rsm_rules.items():
+            if not ok:
+                raise InputError(f"rsm_{name} must be {rule}, got {getattr(rsm, name)}")
+        for method, solver in self.solvers.items():
+            if method not in SOLVERS or solver not in SOLVERS[method]:
+                raise InputError(f"unknown solver {solver!r} for {method!r}: {SOLVERS}")
+        return replace(self, methods=methods, rsm=rsm, solvers=dict(self.solvers))
+
+    def as_dict(self) -> dict:
+        """The parameters as plain values (``summary.json``), solvers filled in."""
+        d = asdict(self)
+        d["methods"] = list(self.methods)
+        d["solvers"] = {m: self.solver(m) for m in self.methods}
+        return d
+
+
+def _check_numbers(obj, prefix: str) -> None:
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if f.type not in ("int", "float", "float | None") or value is None and "None" in f.type:
+            continue
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise InputError(f"{prefix}{f.name} must be a number, got {value!r}")

@@ -1,0 +1,139 @@
+"""The fits of a calibration: one per method, period and fold, run as independent jobs in this
+process or in worker processes."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.progress import progress_bar
+from .methods import Fit, fill, fit_edges
+from .problem import FitProblem
+from .rsm import RsmOptions, RsmProblem, choose_strength
+from .solvers import FitError
+
+#: Relative cost per method (the fit benchmark), to start the longest jobs first.
+_COST = {"mfm": 0.01, "asm": 0.3, "ssm": 1.0, "rsm": 2.5}
+
+
+def fit_period(
+    method: str,
+    problem: FitProblem,
+    solver: str | None = None,
+    rsm: RsmOptions = RsmOptions(),
+    seed: int = 1,
+    ssm: Fit | None = None,
+) -> Fit:
+    """Fit one period from its trips: average by origin-destination, fit ``method``, fill.
+
+    ``seed``: RSM's inner folds; ``ssm``: SSM's fit of the same trips with Clarabel, which is
+    RSM's when RSM chooses λ = 0.
+    """
+    if method != "rsm":
+        a_avg, t_avg = problem.averaged()
+        return fill(fit_edges(method, a_avg, t_avg, problem.edges, solver), problem.edges)
+    strength = rsm.strength
+    if strength is None:
+        strength = choose_strength(problem, rsm, seed)
+    if strength <= 0 and ssm is not None:
+        return Fit(ssm.factor, ssm.observed, 0.0)
+    a_avg, t_avg = problem.averaged()
+    return RsmProblem(a_avg, t_avg, problem.edges, rsm.kappa).fit(strength)
+
+
+@dataclass(frozen=True)
+class FitJob:
+    """Fits of ``methods`` on the trips of one period and fold (fold -1: all of the period's)."""
+
+    period: int
+    fold: int
+    methods: tuple[str, ...]
+    solvers: tuple[str, ...]
+    problem: FitProblem
+
+    def cost(self) -> float:
+        return self.problem.routes.nnz * sum(_COST[m] for m in self.methods)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """One fit of a job, or the solver's message where it failed."""
+
+    method: str
+    period: int
+    fold: int
+    fit: Fit | None
+    error: str = ""
+
+
+@dataclass(frozen=True)
+class FitRunner:
+    """Runs jobs with the calibration's RSM options (``seed``: RSM's inner folds)."""
+
+    rsm: RsmOptions = RsmOptions()
+    seed: int = 1
+
+    def run(self, job: FitJob) -> list[FitResult]:
+        """The job's fits in order; RSM reuses SSM's fit when it chooses λ = 0."""
+        out, ssm = [], None
+        for method, solver in zip(job.methods, job.solvers):
+            try:
+                fit = fit_period(method, job.problem, solver, self.rsm, self.seed, ssm)
+            except FitError as exc:
+                out.append(FitResult(method, job.period, job.fold, None, str(exc)))
+                continue
+            if method == "ssm":
+                ssm = fit
+            out.append(FitResult(method, job.period, job.fold, fit))
+        return out
+
+
+def plan_jobs(
+    problem: FitProblem,
+    rows_of_period: Sequence[np.ndarray],
+    fold_of_trip: np.ndarray,
+    folds: int,
+    methods: Sequence[str],
+    solvers: dict[str, str],
+) -> list[FitJob]:
+    """Every (period, fold) job of every method, largest first.
+
+    SSM and RSM of the same trips share a job when SSM uses Clarabel: RSM's fit with λ = 0 is
+    then SSM's (the same problem and solver), which dense periods usually choose.
+    """
+    groups = [(m,) for m in methods]
+    if {"ssm", "rsm"} <= set(methods) and solvers["ssm"] == "clarabel":
+        groups = [g for g in groups if g[0] not in ("ssm", "rsm")] + [("ssm", "rsm")]
+    jobs = []
+    for group in groups:
+        for p, rows in enumerate(rows_of_period):
+            subsets = [(-1, rows)] + [(f, rows[fold_of_trip[rows] != f]) for f in range(folds)]
+            for f, train in subsets:
+                if len(train) and (f < 0 or len(train) < len(rows)):
+                    solver = tuple(solvers[m] for m in group)
+                    jobs.append(FitJob(p, f, group, solver, problem.subset(train)))
+    jobs.sort(key=lambda job: (-job.cost(), job.methods, job.period, job.fold))
+    return jobs
+
+
+def run_jobs(
+    jobs: list[FitJob], runner: FitRunner, n_workers: int, progress: bool = False
+) -> Iterator[FitResult]:
+    """Every fit of ``jobs``, in ``n_workers`` processes (1: this one)."""
+    n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
+    total = sum(len(job.methods) for job in jobs)
+    with progress_bar(progress, "fit", " fits", total) as bar:
+        if n_workers <= 1:
+            for job in jobs:
+                yield from runner.run(job)
+                bar.update(len(job.methods))
+            return
+        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("fork")) as pool:
+            for job, results in zip(jobs, pool.map(runner.run, jobs, chunksize=1)):
+                yield from results
+                bar.update(len(job.methods))

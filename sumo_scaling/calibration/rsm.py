@@ -1,0 +1,174 @@
+"""RSM, regularised scaling: SSM's loss and bounds plus a hierarchical pace prior, with its
+strength λ chosen by inner cross-validation on the training trips."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .evaluation import assign_folds
+from .methods import Fit, fill, observed_fit, used_columns
+from .problem import EdgeTerms, FitProblem, average_by_key
+from .solvers import ClarabelQp, clarabel_bounded_lsq, residual_qp
+
+#: Duality-gap tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense
+#: periods of a Manhattan weekday, with about a fifth fewer solver iterations.
+INNER_TOL = 1e-4
+
+
+@dataclass(frozen=True)
+class RsmOptions:
+    """The λ grid searched by inner cross-validation, or one fixed λ.
+
+    ``kappa`` weighs the cell level (cell paces toward one network pace) against the edge level
+    (edge times toward their cell's pace); ``inner_folds`` splits the training trips for choosing
+    λ, of which the first ``inner_rounds`` are held out in turn (1: one validation split, the
+    cheapest). The grid is walked from weak to strong and the walk stops at a rising score
+    ``stop_errors`` standard errors (relative ``1/sqrt(n)`` each) above the best: such a λ is
+    clearly worse and, past the minimum of the score curve, so is every stronger one (``inf``
+    walks the whole grid).
+    """
+
+    strengths: tuple[float, ...] = (0.0, 10.0, 100.0, 1000.0)
+    strength: float | None = None
+    kappa: float = 0.1
+    inner_folds: int = 2
+    inner_rounds: int = 1
+    stop_errors: float = 3.0
+
+
+class RsmProblem:
+    """One set of averaged trips as RSM's QP, solved for any λ (the matrices are built once).
+
+    min ||m x - t||² + λ ||d x - e h||² + λ κ ||w_cell (h - η)||² over lo <= x <= hi: ``d x`` are
+    the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them, ``η`` one
+    pace for the network. QP variables: x, h, η and the trip residuals r; the penalties go into the
+    quadratic form directly. λ = 0 is SSM's smaller QP in (x, r); solves at λ > 0 with the same
+    tolerance share one Clarabel setup.
+    """
+
+    def __init__(self, a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms, kappa: float):
+        self.edges, self.kappa = edges, kappa
+        self.used, self.m = used_columns(a, edges.free_time_s)
+        self.lo, self.hi = np.ones(len(self.used)), edges.upper[self.used]
+        self.t = np.asarray(t_s, float)
+        self._quadratic: tuple[sp.csc_matrix, sp.csc_matrix] | None = None
+        self._n_cells = 0
+        self._qps: dict[float | None, ClarabelQp] = {}
+
+    def solve(self, strength: float, tol: float | None = None) -> np.ndarray:
+        """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`."""
+        if strength <= 0:
+            x = clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
+        else:
+            penalty, data = self._quadratic or self._build()
+            if tol not in self._qps:
+                # the free variables between x and r: the cells' paces h and η
+                h_eta = self._n_cells + 1
+                self._qps[tol] = residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
+            x = self._qps[tol].solve((2.0 * strength * penalty + data).tocsc())
+        return np.clip(x[: len(self.used)], self.lo, self.hi)
+
+    def fit(self, strength: float, tol: float | None = None) -> Fit:
+        """All edges' factors at λ = ``strength``, unobserved ones filled."""
+        x = self.solve(strength, tol)
+        return fill(observed_fit(self.edges.n_edges, self.used, x, strength), self.edges)
+
+    def _build(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        free_time_s, edge_cells, kappa = self.edges.free_time_s, self.edges.cells, self.kappa
+        length_m = self.edges.length_m
+        used, (n, k) = self.used, self.m.shape
+        length = (free_time_s if length_m is None else length_m)[used]
+        cells = edge_cells[used]
+        cells = cells[:, np.flatnonzero(cells.getnnz(axis=0) > 0)]
+        b = sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells
+        e = (sp.diags(length) @ b).tocsc()
+        w2 = b.T @ length**2
+        dd = sp.diags(free_time_s[used])
+        n_cells = self._n_cells = e.shape[1]
+        # ½ zᵀ p z for z = (x, h, η, r), upper triangle: the penalties' Hessian, then ||r||²
+        penalty = sp.bmat(
+            [
+                [dd @ dd, -(dd @ e), None],
+                [None, e.T @ e + kappa * sp.diags(w2), -kappa * sp.csc_matrix(w2[:, None])],
+                [None, None, sp.csc_matrix([[kappa * w2.sum()]])],
+            ]
+        )
+        z = k + n_cells + 1
+        penalty = sp.triu(sp.block_diag([penalty, sp.csc_matrix((n, n))]), format="csc")
+        data = sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc")
+        self._quadratic = penalty, data
+        return self._quadratic
+
+
+def fit_rsm(
+    a: sp.csr_matrix,
+    t_s: np.ndarray,
+    edges: EdgeTerms,
+    strength: float,
+    kappa: float = RsmOptions.kappa,
+    tol: float | None = None,
+) -> Fit:
+    """RSM with a given λ: edge paces shrunk toward their cells' paces, cells toward one pace.
+
+    The penalty is in seconds: λ Σ_e (x_e t_e − length_e h_cell(e))² + λ κ Σ_g w_g² (h_g − η)²,
+    beside SSM's squared trip-time residuals and with its bounds; w_g² sums the squared lengths
+    of the cell's edges (an edge in several cells shared equally). λ = 0 is SSM; a large λ makes
+    all edges of a cell move at one speed (where the bounds allow), then the whole network.
+    ``tol``: the solver's tolerance (see :class:`ClarabelQp`). Unobserved edges get NaN
+    (see :func:`~sumo_scaling.calibration.methods.fill`).
+    """
+    problem = RsmProblem(a, t_s, edges, kappa)
+    return observed_fit(edges.n_edges, problem.used, problem.solve(strength, tol), strength)
+
+
+def inner_scores(
+    problem: FitProblem, options: RsmOptions = RsmOptions(), seed: int = 1
+) -> tuple[dict[float, float], int]:
+    """Median absolute error on the inner validation trips of each λ walked, weak to strong.
+
+    Returns the scores and the number of validation trips (see :class:`RsmOptions` for the
+    walk and its stop).
+    """
+    a, t_s = problem.routes, problem.duration_s
+    folds = assign_folds(np.zeros(len(t_s), np.int64), options.inner_folds, seed)
+    rounds = range(max(1, min(options.inner_rounds, options.inner_folds)))
+    validated = folds < len(rounds)
+    clearly_worse = 1.0 + options.stop_errors / np.sqrt(validated.sum())
+    splits = []
+    for f in rounds:
+        train = folds != f
+        a_avg, t_avg = average_by_key(a[train], t_s[train], problem.od_key[train])
+        splits.append((folds == f, RsmProblem(a_avg, t_avg, problem.edges, options.kappa)))
+    free_time_s = problem.edges.free_time_s
+    err = np.empty(len(t_s))
+    scores: dict[float, float] = {}
+    previous = np.inf
+    for strength in sorted(options.strengths):
+        for test, split in splits:
+            fit = split.fit(strength, INNER_TOL)
+            err[test] = np.abs(a[test] @ (fit.factor * free_time_s) - t_s[test])
+        score = scores[float(strength)] = float(np.median(err[validated]))
+        if score > previous and score > min(scores.values()) * clearly_worse:
+            break
+        previous = score
+    return scores, int(validated.sum())
+
+
+def choose_strength(
+    problem: FitProblem, options: RsmOptions = RsmOptions(), seed: int = 1
+) -> float:
+    """λ of the grid chosen by inner cross-validation on these trips.
+
+    The score is the median absolute error on the inner folds (:func:`inner_scores`); the strongest
+    λ whose score is within a relative ``1/sqrt(n)`` of the best wins (a one-standard-error rule),
+    so that scarce, noisy data lean toward the cells' paces. With too few trips to split, the
+    strongest λ.
+    """
+    if len(problem) < 5 * options.inner_folds:
+        return float(max(options.strengths))
+    scores, n_validated = inner_scores(problem, options, seed)
+    near_best = min(scores.values()) * (1.0 + 1.0 / np.sqrt(n_validated))
+    return max(strength for strength, score in scores.items() if score <= near_best)

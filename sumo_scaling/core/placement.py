@@ -1,0 +1,101 @@
+"""Place cleaned trips on the network: candidate edges at both ends, then the route whose length
+is closest to the recorded distance, then the path-speed rule. Both halves place their trips here:
+the calibration its observations, the fleet simulation its requests."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+
+from .matching import Candidates, EdgeMatcher
+from .network import Network
+from .progress import status
+from .routing import Router
+from .trips import MPH_TO_MPS, TripFilter
+
+
+@dataclass(frozen=True)
+class PlacementOptions:
+    """How trip ends are matched to edges: up to ``candidates`` edges per end within
+    ``match_radius_m``, those farther than the nearest plus ``match_tolerance_m`` left out."""
+
+    candidates: int = 4
+    match_radius_m: float = 100.0
+    match_tolerance_m: float = 30.0
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Trips on the network.
+
+    ``trips`` keeps the placed rows and adds ``network_distance_m``, ``origin_edge``,
+    ``origin_pos_m``, ``destination_edge``, ``destination_pos_m`` and ``free_flow_s``;
+    ``route_matrix`` (trips x edges) holds the share of every edge each route drives; ``od_key``
+    numbers the origin-destination edge pairs; ``distance_offset`` compares route and recorded
+    distances; ``timings_s`` has ``match`` and ``route``.
+    """
+
+    trips: pd.DataFrame
+    route_matrix: sp.csr_matrix
+    od_key: np.ndarray
+    distance_offset: dict
+    timings_s: dict
+
+
+def place_trips(
+    net: Network,
+    trips: pd.DataFrame,
+    dropped: Counter,
+    options: PlacementOptions = PlacementOptions(),
+    trip_filter: TripFilter = TripFilter(),
+    progress: bool = False,
+) -> Placement:
+    """Match and route ``trips`` (from :func:`sumo_scaling.core.trips.read_trips`).
+
+    Drops are counted into ``dropped``: ``unmatched``, ``unroutable`` and
+    ``path_speed_above_max`` (route distance / recorded duration above the filter's maximum).
+    """
+    clock = time.perf_counter()
+    status(progress, f"match: {len(trips)} trips, {2 * len(trips)} points")
+    matcher = EdgeMatcher(net)
+    kw = dict(
+        k=options.candidates, radius_m=options.match_radius_m, tolerance_m=options.match_tolerance_m
+    )
+    co = matcher.candidates(trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy(), **kw)
+    cd = matcher.candidates(trips.dropoff_x.to_numpy(), trips.dropoff_y.to_numpy(), **kw)
+    matched = co.matched & cd.matched
+    dropped["unmatched"] = int((~matched).sum())
+    trips = trips[matched].reset_index(drop=True)
+    co, cd = (Candidates(c.edge[matched], c.pos_m[matched], c.dist_m[matched]) for c in (co, cd))
+    timings = {"match": time.perf_counter() - clock}
+
+    clock = time.perf_counter()
+    routes = Router(net).route(co, cd, trips.distance_m.to_numpy(), progress=progress)
+    timings["route"] = time.perf_counter() - clock
+    dropped["unroutable"] = int((~routes.ok).sum())
+    offset = np.abs(routes.distance_m - trips.distance_m.to_numpy())[routes.ok]
+    distance_offset = {
+        "within_250m": round(float(np.mean(offset <= 250)), 4) if len(offset) else None,
+        "within_1km": round(float(np.mean(offset <= 1000)), 4) if len(offset) else None,
+        "n": int(len(offset)),
+    }
+    with np.errstate(invalid="ignore", divide="ignore"):
+        path_speed = routes.distance_m / trips.duration_s.to_numpy()
+    too_fast = routes.ok & (path_speed > trip_filter.max_path_speed_mph * MPH_TO_MPS)
+    dropped["path_speed_above_max"] = int(too_fast.sum())
+    use = np.flatnonzero(routes.ok & ~too_fast)
+    trips = trips.iloc[use].reset_index(drop=True)
+    trips["network_distance_m"] = routes.distance_m[use]
+    trips["origin_edge"] = net.edge_id[routes.origin[use]]
+    trips["origin_pos_m"] = routes.origin_pos_m[use]
+    trips["destination_edge"] = net.edge_id[routes.destination[use]]
+    trips["destination_pos_m"] = routes.destination_pos_m[use]
+    a = routes.matrix(net.n_edges, use)
+    trips["free_flow_s"] = a @ net.free_flow_time_s
+    od_key = routes.origin[use] * net.n_edges + routes.destination[use]
+    return Placement(trips, a, od_key, distance_offset, timings)

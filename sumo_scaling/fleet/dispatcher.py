@@ -1,0 +1,162 @@
+"""The operator's dispatching: every batch assigns waiting requests to taxis, a request assigned
+to a busy taxi waits for it, and a request not picked up by its deadline is cancelled."""
+
+from __future__ import annotations
+
+import heapq
+from collections import Counter
+
+import numpy as np
+import scipy.sparse as sp
+
+from .ledger import FleetState, RequestLedger, RequestState
+from .operator import FleetController
+from .sumo import SumoTaxis
+
+
+class Dispatcher:
+    """Batch assignment, deferred dispatch and pickup deadlines (ΔT_max)."""
+
+    def __init__(
+        self,
+        ledger: RequestLedger,
+        fleet: FleetState,
+        ctl: FleetController,
+        sumo: SumoTaxis,
+        route_matrix: sp.csr_matrix,
+        config,
+    ):
+        self.ledger, self.fleet, self.ctl, self.sumo = ledger, fleet, ctl, sumo
+        self.route = route_matrix
+        self.cfg = config
+        self.deadlines: list[tuple[float, str]] = []
+        self.counts: Counter = Counter()
+
+    def refresh(self, now: float) -> dict[str, int]:
+        """Sync open reservations and idle taxis with SUMO; returns state per open person."""
+        import libsumo
+
+        fleet = self.fleet
+        state = self.sumo.reservations()
+        alive = set(libsumo.vehicle.getTaxiFleet(-1))
+        fleet.gone |= np.array([v not in alive for v in fleet.ids])
+        for i, q in enumerate(fleet.queue):
+            if q:
+                fleet.queue[i] = [p for p in q if p in state]
+        for vid in libsumo.vehicle.getTaxiFleet(0):
+            i = fleet.row[vid]
+            if i in fleet.deferred:
+                fleet.queue[i] = [fleet.deferred[i]]
+                continue
+            fleet.queue[i] = []
+            fleet.free_s[i] = now
+            edge = libsumo.vehicle.getRoadID(vid)
+            if edge.startswith(":") or edge == "":
+                continue
+            fleet.free_edge[i] = self.ctl.network.index([edge])[0]
+            fleet.free_pos[i] = min(
+                libsumo.vehicle.getLanePosition(vid), self.ctl.network.length_m[fleet.free_edge[i]]
+            )
+        return state
+
+    def batch(self, now: float, new: list[int]) -> None:
+        """Assign the batch's waiting requests ``new`` (ledger rows); the rest are rejected."""
+        ledger, fleet, req = self.ledger, self.fleet, self.ledger.req
+        state = self.refresh(now)
+        waiting = [i for i in new if state.get(ledger.pid(i), 0) in (1, 2)]
+        for i in new:
+            if ledger.status[i] == RequestState.PENDING and i not in waiting:
+                ledger.status[i] = RequestState.LOST_IN_SUMO
+        open_n = np.array([len(q) for q in fleet.queue])
+        avail = np.flatnonzero((open_n < self.cfg.max_open_per_vehicle) & ~fleet.gone)
+        assigned: set[int] = set()
+        if waiting and len(avail):
+            rows = np.array(waiting)
+            max_wait_s = self.cfg.operator.max_wait_s
+            budget = req.request_time_s.to_numpy()[rows] + max_wait_s - now
+            result = self.ctl.assign(
+                req.origin.to_numpy()[rows],
+                req.origin_pos_m.to_numpy()[rows],
+                req.distance_m.to_numpy()[rows],
+                budget,
+                fleet.free_edge[avail],
+                fleet.free_pos[avail],
+                np.maximum(fleet.free_s[avail] - now, 0.0),
+                open_n[avail] > 0,
+            )
+            self.counts["candidate_pairs"] += result.n_candidates
+            od_s = self.route[rows[result.request]] @ self.ctl.traveltime_s
+            for k, (ri, vi) in enumerate(zip(result.request, result.vehicle)):
+                i, v = int(rows[ri]), int(avail[vi])
+                pid = ledger.pid(i)
+                busy = bool(fleet.queue[v])
+                if busy or self._dispatch(v, pid):
+                    fleet.queue[v].append(pid)
+                    if busy:
+                        fleet.deferred[v] = pid
+                    assigned.add(i)
+                    ledger.assign(i, fleet.ids[v])
+                    start = max(now, fleet.free_s[v])
+                    fleet.free_s[v] = start + result.pickup_s[k] + od_s[k]
+                    fleet.free_s[v] += self.cfg.pickup_duration_s + self.cfg.dropoff_duration_s
+                    fleet.free_edge[v], fleet.free_pos[v] = ledger.dest[pid]
+                    deadline = req.request_time_s.iat[i] + max_wait_s
+                    heapq.heappush(self.deadlines, (deadline, pid))
+        for i in waiting:
+            if i not in assigned:
+                ledger.status[i] = RequestState.REJECTED
+                self.sumo.remove_person(ledger.pid(i))
+
+    def _dispatch(self, v: int, pid: str) -> bool:
+        vid = self.fleet.ids[v]
+        return self.sumo.dispatch(vid, pid, f"dispatch {pid} to {vid}")
+
+    def _cancel(self, v: int, pid: str) -> None:
+        """Take ``pid`` off taxi ``v``'s plan and out of SUMO."""
+        self.fleet.drop(v, pid)
+        self.sumo.remove_person(pid)
+
+    def dispatch_deferred(self) -> None:
+        """Send the taxis that became idle to the request they were assigned while busy."""
+        import libsumo
+
+        fleet = self.fleet
+        if not fleet.deferred:
+            return
+        idle = set(libsumo.vehicle.getTaxiFleet(0))
+        for v, pid in list(fleet.deferred.items()):
+            if fleet.ids[v] not in idle:
+                continue
+            del fleet.deferred[v]
+            if not self._dispatch(v, pid):
+                self.ledger.unassign(self.ledger.row_of[pid], RequestState.REJECTED)
+                self._cancel(v, pid)
+
+    def check_deadlines(self, now: float) -> None:
+        """Cancel assigned requests not picked up by their deadline (pickup within ΔT_max)."""
+        ledger, fleet = self.ledger, self.fleet
+        while self.deadlines and self.deadlines[0][0] <= now:
+            _, pid = heapq.heappop(self.deadlines)
+            i = ledger.row_of[pid]
+            if ledger.status[i] != RequestState.ASSIGNED:
+                continue
+            riding = self.sumo.riding(pid)
+            if riding is None or riding:
+                continue  # on board, or already delivered and gone
+            v = fleet.row[ledger.vehicle[i]]
+            if fleet.deferred.get(v) == pid:  # never reached SUMO's taxi
+                del fleet.deferred[v]
+                ledger.status[i] = RequestState.LATE
+                self._cancel(v, pid)
+                continue
+            if fleet.gone[v] or not self.sumo.exists(fleet.ids[v]):
+                # removing a person whose taxi left the network crashes libsumo: it stays
+                fleet.gone[v] = True
+                ledger.status[i] = RequestState.STRANDED
+                continue
+            ledger.status[i] = RequestState.LATE
+            # SUMO drops the cancelled stops and keeps the taxi's other customers
+            self._cancel(v, pid)
+            # no customer left in SUMO (at most a deferred request): park it in micro
+            if fleet.queue[v] in ([], [fleet.deferred.get(v)]) and not self.cfg.meso:
+                self.sumo.park_ahead(fleet.ids[v])

@@ -1,0 +1,235 @@
+"""AMoD fleet simulation in libsumo: SUMO taxis driven by the batch operator.
+
+Requests become SUMO persons with a taxi ride at their request time; taxis use the ``traci``
+dispatch algorithm, so only the operator (:mod:`.dispatcher`, :mod:`.rebalancer`) assigns them.
+At every period of the travel times, each edge's time is set for routing
+(``edge.adaptTraveltime``, and in the rerouting engine that taxis route with) and its speed so that
+vehicles also drive at it (``edge.setMaxSpeed``).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+
+from ..core.clock import DAY_S
+from ..core.errors import InputError
+from ..core.geojson import load_zones
+from ..core.network import Network
+from ..core.progress import progress_bar
+from ..core.tripinfo import empty_tripinfo, read_teleports, read_tripinfo
+from ..core.weights import TravelTimes
+from .dispatcher import Dispatcher
+from .kpis import SimulationResult, kpi_dict, request_table, vehicle_table, write_results
+from .ledger import FleetState, RequestLedger
+from .operator import FleetController, OperatorParams
+from .rebalancer import Rebalancer
+from .sumo import ErrorLog, SumoTaxis, apply_traveltimes, start_sumo, write_landmarks
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Parameters of one fleet simulation (times in seconds from midnight of the simulated day).
+
+    ``meso``: SUMO's mesoscopic model (micro otherwise); ``cell_m``: side of the rebalancing
+    regions, unless ``zones`` names a GeoJSON of them; ``speed_correction``: factor on every
+    edge speed; ``max_open_per_vehicle``: requests a taxi may hold (one deferred while busy);
+    ``drain_s``: time after the last request of a run whose end is not given.
+    """
+
+    fleet: int = 100
+    begin_s: float = 0.0
+    end_s: float = float(DAY_S)
+    seed: int = 0
+    meso: bool = True
+    operator: OperatorParams = OperatorParams()
+    cell_m: float = 1000.0
+    zones: str = ""
+    pickup_duration_s: float = 0.0
+    dropoff_duration_s: float = 0.0
+    speed_correction: float = 1.0
+    max_open_per_vehicle: int = 2
+    drain_s: float = 1800.0
+
+    def validated(self) -> SimulationConfig:
+        if int(self.fleet) != self.fleet or self.fleet < 1:
+            raise InputError(f"fleet must be a positive whole number, got {self.fleet}")
+        if not self.end_s > self.begin_s >= 0:
+            raise InputError(f"need 0 <= begin < end, got {self.begin_s} and {self.end_s}")
+        op = self.operator
+        if not (op.batch_s >= 1 and op.max_wait_s > 0 and op.rebalance_s > 0):
+            raise InputError("batch_s must be at least 1 s, max_wait_s and rebalance_s positive")
+        if not (self.speed_correction > 0 and self.cell_m > 0):
+            raise InputError("speed_correction and cell_m must be positive")
+        if self.max_open_per_vehicle < 1:
+            raise InputError("max_open_per_vehicle must be at least 1")
+        if not self.drain_s >= 0:
+            raise InputError(f"drain_s must be non-negative, got {self.drain_s}")
+        if self.zones:
+            load_zones(self.zones)  # a clear error now rather than once SUMO runs
+        return self
+
+
+def simulate(
+    network: Network,
+    requests: pd.DataFrame,
+    route_matrix: sp.csr_matrix,
+    config: SimulationConfig,
+    traveltimes: TravelTimes | None = None,
+    out_dir: str | Path | None = None,
+    progress: bool = False,
+) -> SimulationResult:
+    """Run the fleet on the requests and compute its KPIs.
+
+    Parameters
+    ----------
+    network
+        The loaded network (its ``path`` is given to SUMO).
+    requests, route_matrix
+        From :func:`sumo_scaling.fleet.requests.build_requests`.
+    config
+        Fleet size, simulated time, operator and SUMO mode.
+    traveltimes
+        Edge travel times per period (a weight file); ``None``: free flow.
+    out_dir
+        Where to write ``kpis.json``, ``requests.parquet``, ``vehicles.parquet``, ``timing.json``
+        and SUMO's ``tripinfo.xml``; a temporary directory if not given.
+    progress
+        Show a progress bar of simulated time.
+
+    Notes
+    -----
+    An interrupted run (Ctrl-C or an error) still writes what it has, with ``complete`` false.
+    """
+    import libsumo
+
+    config = config.validated()
+    traveltimes = traveltimes or TravelTimes.free_flow(network)
+    clock = time.perf_counter()
+    tmp = tempfile.TemporaryDirectory(prefix="sumo-scaling-sim-") if out_dir is None else None
+    out = Path(tmp.name if tmp is not None else out_dir)
+    work = out / ".sumo"
+    work.mkdir(parents=True, exist_ok=True)
+    tripinfo = work / "tripinfo.xml"
+    zones = load_zones(config.zones) if config.zones else None
+    ctl = FleetController(network, config.operator, config.cell_m, zones=zones)
+    ledger, errors = RequestLedger(requests), ErrorLog()
+    sumo = SumoTaxis(network, errors)
+    least_s = traveltimes.least(config.begin_s, config.end_s, network)
+    landmarks = write_landmarks(network, work / "landmarks.txt", least_s, ctl.served_edge)
+    start_sumo(network, work, config, tripinfo, landmarks)
+    outcome, sim_end, rebalancer = {"complete": True, "failure": ""}, config.begin_s, None
+    try:
+        fleet = FleetState(
+            *sumo.insert_fleet(ctl, config.fleet, config.meso, config.seed), config.begin_s
+        )
+        dispatcher = Dispatcher(ledger, fleet, ctl, sumo, route_matrix, config)
+        rebalancer = Rebalancer(ledger, fleet, ctl, sumo)
+        with progress_bar(
+            progress, f"simulate {traveltimes.name}", " s", int(config.end_s - config.begin_s)
+        ) as bar:
+            sim_end = _drive(network, config, traveltimes, ctl, sumo, dispatcher, rebalancer, bar)
+    except KeyboardInterrupt:
+        outcome, sim_end = (
+            {"complete": False, "failure": "interrupted"},
+            libsumo.simulation.getTime(),
+        )
+    except (libsumo.TraCIException, libsumo.FatalTraCIError) as exc:
+        outcome = {"complete": False, "failure": f"libsumo: {exc}"}
+        sim_end = libsumo.simulation.getTime()
+    except BaseException:
+        libsumo.close()
+        raise
+    try:
+        libsumo.close()
+    except Exception as exc:  # noqa: BLE001 - closing must not hide the results
+        errors.add(f"close: {exc}")
+    if landmarks is not None:
+        landmarks.unlink(missing_ok=True)
+    wall = time.perf_counter() - clock
+    result = _results(
+        network,
+        ledger,
+        rebalancer,
+        errors,
+        config,
+        traveltimes.name,
+        tripinfo,
+        work,
+        float(sim_end - config.begin_s),
+        outcome,
+    )
+    result.wall_s = wall
+    result.written = write_results(result, out, tripinfo)
+    if tmp is not None:
+        tmp.cleanup()
+        result.written = {}
+    return result
+
+
+def _drive(network, config, traveltimes, ctl, sumo, dispatcher, rebalancer, bar) -> float:
+    """The main loop: SUMO steps of 1 s, the operator's batches and rebalancing; returns the
+    time reached."""
+    import libsumo
+
+    begin, end, batch_s = config.begin_s, config.end_s, config.operator.batch_s
+    changes = set(traveltimes.changes(begin, end))
+    tt = traveltimes.at(begin, network)
+    ctl.set_traveltimes(tt)
+    apply_traveltimes(network, tt, config.speed_correction)
+    new = dispatcher.ledger.release(begin + batch_s, sumo, ctl.served_edge, config.meso)
+    next_batch, next_rebalance = begin + batch_s, begin + config.operator.rebalance_s
+    t = begin
+    while t < end:
+        t += 1.0
+        libsumo.simulationStep(t)
+        bar.update(1)
+        # the first step inserted the taxis and started SUMO's router: its times now
+        if t in changes or t == begin + 1.0:
+            tt = traveltimes.at(t, network)
+            ctl.set_traveltimes(tt)
+            router = sumo.router_vehicle(dispatcher.fleet.ids)
+            apply_traveltimes(network, tt, config.speed_correction, router)
+        rebalancer.dispatch()
+        dispatcher.check_deadlines(t)
+        if rebalancer.active:
+            rebalancer.track()
+        if t >= next_batch:
+            dispatcher.batch(t, new)
+            new = dispatcher.ledger.release(t + batch_s, sumo, ctl.served_edge, config.meso)
+            next_batch += batch_s
+        dispatcher.dispatch_deferred()
+        if t >= next_rebalance:
+            rebalancer.rebalance(t)
+            next_rebalance += config.operator.rebalance_s
+    return t
+
+
+def _results(
+    network, ledger, rebalancer, errors, config, name, tripinfo, work, simulated_s, outcome
+):
+    """Tables and KPIs from SUMO's outputs and the operator's ledger."""
+    try:
+        taxis, rides = read_tripinfo(tripinfo)
+    except (OSError, ValueError, SyntaxError) as exc:
+        taxis, rides = empty_tripinfo()
+        outcome = {
+            "complete": False,
+            "failure": outcome["failure"] or f"tripinfo unreadable: {exc}",
+        }
+    fleet_ids = [f"taxi{i}" for i in range(config.fleet)]
+    reposition_m = rebalancer.reposition_m if rebalancer is not None else np.zeros(config.fleet)
+    requests = request_table(ledger, rides, network)
+    vehicles = vehicle_table(taxis, rides, fleet_ids, reposition_m)
+    counts = {
+        "rebalancing_moves": rebalancer.moves if rebalancer is not None else 0,
+        "teleports": read_teleports(work / "statistics.xml"),
+    }
+    kpis = kpi_dict(requests, vehicles, taxis, config, name, simulated_s, outcome, counts, errors)
+    return SimulationResult(kpis, requests, vehicles, 0.0)

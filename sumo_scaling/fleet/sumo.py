@@ -1,0 +1,300 @@
+"""The SUMO side of a fleet run: libsumo started headless with the taxi device under TraCI
+dispatch, each period's edge times, the landmark table, and the calls the operator makes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..core.errors import InputError
+from ..core.files import write_text_atomic
+from ..core.network import Network, sumo_binary
+from .operator import FleetController
+
+if TYPE_CHECKING:
+    from .simulation import SimulationConfig
+
+
+def _vtype_file(path: Path, config: SimulationConfig) -> Path:
+    path.write_text(
+        "<additional>\n"
+        '    <vType id="taxi" vClass="passenger" personCapacity="1" speedDev="0">\n'
+        '        <param key="has.taxi.device" value="true"/>\n'
+        '        <param key="has.rerouting.device" value="true"/>\n'
+        f'        <param key="device.taxi.pickUpDuration" value="{config.pickup_duration_s}"/>\n'
+        f'        <param key="device.taxi.dropOffDuration" value="{config.dropoff_duration_s}"/>\n'
+        "    </vType>\n"
+        '    <vType id="replay" vClass="passenger" speedDev="0"/>\n'
+        "</additional>\n"
+    )
+    return path
+
+
+def start_sumo(
+    network: Network,
+    work: Path,
+    config: SimulationConfig,
+    tripinfo: Path,
+    landmarks: Path | None = None,
+) -> None:
+    """Start libsumo headless with the taxi device under TraCI dispatch.
+
+    With ``landmarks`` (from :func:`write_landmarks`), taxis route with SUMO's landmark A*
+    (ALT), which SUMO loads when it inserts the first taxi.
+    """
+    import libsumo
+
+    args = [
+        sumo_binary("sumo"),
+        "-n",
+        str(network.path),
+        "-a",
+        str(_vtype_file(work / "types.add.xml", config)),
+        "--begin",
+        f"{config.begin_s:.0f}",
+        "--seed",
+        str(config.seed),
+        "--device.taxi.dispatch-algorithm",
+        "traci",
+        "--device.taxi.dispatch-period",
+        "1",
+        "--device.taxi.idle-algorithm",
+        "stop",
+        # taxis route on the edges' speeds (set per period), not on SUMO's measured mean speeds
+        "--routing-algorithm",
+        "astar",
+        "--device.rerouting.adaptation-interval",
+        "0",
+        "--tripinfo-output",
+        str(tripinfo),
+        "--tripinfo-output.write-unfinished",
+        "--statistic-output",
+        str(work / "statistics.xml"),
+        "--error-log",
+        str(work / "sumo-messages.log"),
+        "--no-step-log",
+        "--no-warnings",
+        "--duration-log.disable",
+    ]
+    if config.meso:
+        args.append("--mesosim")
+    if landmarks is not None:
+        args += ["--astar.landmark-distances", str(landmarks)]
+    libsumo.start(args)
+
+
+def write_landmarks(
+    network: Network, path: Path, least_s: np.ndarray, candidates: np.ndarray, n: int = 16
+) -> Path | None:
+    """SUMO's landmark table for A* (ALT), on the least travel times of the run.
+
+    Landmarks are the ``candidates`` (a mask over edges, mutually reachable: the operator's
+    served edges) farthest from the centre in ``n`` angular sectors; their distances
+    from and to every edge are shortest paths on ``least_s`` and the junctions' fixed times, so
+    the bounds hold in every period. ``None`` (plain A*) for a network that SUMO numbers
+    differently from :class:`Network` (crossings, walking areas).
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    if network.n_other_edges:
+        return None
+    graph = network.edge_graph(least_s[network.arc_to] + network.arc_via_time_s)
+    xy = network.centroid_xy
+    cand = np.flatnonzero(candidates & np.isfinite(xy).all(axis=1))
+    d = xy[cand] - xy[cand].mean(axis=0)
+    sector = ((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * n).astype(int) % n
+    order = np.lexsort((-np.hypot(d[:, 0], d[:, 1]), sector))
+    marks = cand[order[np.r_[True, sector[order][1:] != sector[order][:-1]]]]
+    # SUMO's distances leave out the costs of both end edges
+    dist_from = dijkstra(graph, indices=marks) - least_s[None, :]
+    dist_to = dijkstra(graph.T.tocsr(), indices=marks) - least_s[marks][:, None]
+    lines = [f"{network.edge_id[m]}\n" for m in marks]
+    for i, m in enumerate(marks):
+        lm = network.edge_id[m]
+        pair = [np.floor(np.clip(x[i], 0, None) * 1000) / 1000 for x in (dist_from, dist_to)]
+        for e, df, dt in zip(network.edge_id, *(np.where(np.isfinite(x), x, -1) for x in pair)):
+            lines.append(f"{lm} {e} {df:.3f} {dt:.3f}\n")
+    return write_text_atomic(path, "".join(lines))
+
+
+def apply_traveltimes(
+    network: Network,
+    traveltime_s: np.ndarray,
+    speed_correction: float,
+    router_vehicle: str | None = None,
+) -> None:
+    """Routing times and driving speeds of every edge for the current period.
+
+    Taxis route with SUMO's rerouting engine, which keeps its own edge times: with
+    ``router_vehicle`` (any vehicle with a rerouting device) they are set too.
+    """
+    import libsumo
+
+    speed = network.length_m / traveltime_s * speed_correction
+    for e, tt, v in zip(network.edge_id, traveltime_s.tolist(), speed.tolist()):
+        libsumo.edge.adaptTraveltime(e, tt)
+        libsumo.edge.setMaxSpeed(e, v)
+        if router_vehicle is not None:
+            libsumo.vehicle.setParameter(router_vehicle, f"device.rerouting.edge:{e}", str(tt))
+
+
+class ErrorLog:
+    """libsumo errors of a run: a count and the first ``keep`` messages."""
+
+    def __init__(self, keep: int = 20):
+        self.count, self.messages, self.keep = 0, [], keep
+
+    def add(self, message: str) -> None:
+        self.count += 1
+        if len(self.messages) < self.keep:
+            self.messages.append(message)
+
+
+class SumoTaxis:
+    """The libsumo calls of the operator: taxis, persons, reservations; errors are logged."""
+
+    def __init__(self, network: Network, errors: ErrorLog):
+        self.net, self.errors = network, errors
+        self.reservation: dict[str, str] = {}  # person -> reservation id
+
+    def insert_fleet(
+        self, ctl: FleetController, fleet: int, meso: bool, seed: int
+    ) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """``fleet`` taxis on served edges drawn by length, each parked at a stop; returns their
+        ids and the edge and position where each waits."""
+        import libsumo
+
+        rng = np.random.default_rng(seed)
+        ok = ctl.wait_edge & (ctl.wait_next >= 0) if meso else ctl.wait_edge
+        served = np.flatnonzero(ok)
+        if len(served) == 0:
+            raise InputError(f"{self.net.path}: no connected edge long enough for taxis")
+        w = self.net.length_m[served]
+        edge = rng.choice(served, size=fleet, p=w / w.sum())
+        pos = self.net.length_m[edge] * rng.uniform(0.1, 0.9, fleet)
+        # meso places a vehicle at the start of its first segment; a taxi whose first stop is on
+        # that edge in a run beginning at time 0 never leaves it: it waits on the next edge
+        wait = ctl.wait_next[edge] if meso else edge
+        if meso:
+            pos[:] = 0.0
+        ids = [f"taxi{i}" for i in range(fleet)]
+        for vid, e, p, we in zip(ids, edge, pos, wait):
+            eid, wid = self.net.edge_id[e], self.net.edge_id[we]
+            libsumo.route.add(f"route:{vid}", [eid] if we == e else [eid, wid])
+            libsumo.vehicle.add(
+                vid, f"route:{vid}", typeID="taxi", depart="now", departPos=f"{p:.2f}", line="taxi"
+            )
+            # a parking stop the idle taxi waits at (without one, it leaves at its edge's end),
+            # on the first lane it may stop on (lane 0 can be a bus lane)
+            for lane in range(libsumo.edge.getLaneNumber(wid)):
+                try:
+                    libsumo.vehicle.setStop(
+                        vid, wid, pos=float(self.net.length_m[we]), laneIndex=lane, flags=1
+                    )
+                    break
+                except libsumo.TraCIException:
+                    continue
+            else:
+                self.errors.add(f"{vid}: no lane of {wid} to wait on")
+        return ids, wait, np.where(wait == edge, pos, self.net.length_m[wait])
+
+    def add_rider(
+        self, pid: str, edge: int, pos: float, depart: float, to: int, arrival: float
+    ) -> bool:
+        """A SUMO person waiting from ``depart`` for a taxi ride; False if SUMO refuses it."""
+        import libsumo
+
+        try:
+            libsumo.person.add(pid, self.net.edge_id[edge], float(pos), float(depart))
+            stage = libsumo.TraCIStage(
+                libsumo.STAGE_DRIVING,
+                line="taxi",
+                edges=[self.net.edge_id[to]],
+                arrivalPos=float(arrival),
+                destStop="",
+            )
+            libsumo.person.appendStage(pid, stage)
+        except libsumo.TraCIException as exc:
+            self.errors.add(f"person {pid}: {exc}")
+            return False
+        return True
+
+    def reservations(self) -> dict[str, int]:
+        """SUMO's state of every open reservation's person (1 new, 2 retrieved, ...)."""
+        import libsumo
+
+        state = {}
+        for r in libsumo.person.getTaxiReservations(0):
+            for p in r.persons:
+                self.reservation[p] = r.id
+                state[p] = r.state
+        return state
+
+    def dispatch(self, vid: str, pid: str, what: str) -> bool:
+        """Send taxi ``vid`` to pick up and drop off ``pid``; False (logged) if SUMO refuses."""
+        import libsumo
+
+        try:
+            libsumo.vehicle.dispatchTaxi(vid, [self.reservation[pid]] * 2)
+        except (libsumo.TraCIException, KeyError) as exc:
+            self.errors.add(f"{what}: {exc}")
+            return False
+        return True
+
+    def remove_person(self, pid: str) -> None:
+        import libsumo
+
+        try:
+            libsumo.person.remove(pid)
+        except libsumo.TraCIException as exc:
+            self.errors.add(f"remove {pid}: {exc}")
+
+    @staticmethod
+    def riding(pid: str) -> bool | None:
+        """Whether ``pid`` is in a vehicle (None: no longer in SUMO)."""
+        import libsumo
+
+        try:
+            return libsumo.person.getVehicle(pid) != ""
+        except libsumo.TraCIException:
+            return None
+
+    @staticmethod
+    def exists(vid: str) -> bool:
+        import libsumo
+
+        try:
+            libsumo.vehicle.getRoadID(vid)
+        except libsumo.TraCIException:
+            return False
+        return True
+
+    def park_ahead(self, vid: str) -> None:
+        """A parking stop at the end of the next edge of a taxi whose only customer was
+        cancelled: SUMO then idles it there (without, a taxi too close to its route's end to brake
+        leaves the network)."""
+        import libsumo
+
+        try:
+            if libsumo.vehicle.getLaneID(vid) == "":
+                return  # parked at a stop: SUMO idles it there
+            route, k = libsumo.vehicle.getRoute(vid), max(libsumo.vehicle.getRouteIndex(vid), 0)
+            edge = route[min(k + 1, len(route) - 1)]
+            if edge == libsumo.vehicle.getRoadID(vid) and k + 1 >= len(route):
+                nxt = [c[0] for c in libsumo.lane.getLinks(libsumo.vehicle.getLaneID(vid))]
+                if not nxt:
+                    return
+                edge = libsumo.lane.getEdgeID(nxt[0])
+                libsumo.vehicle.changeTarget(vid, edge)
+            libsumo.vehicle.setStop(vid, edge, pos=libsumo.lane.getLength(f"{edge}_0"), flags=1)
+        except libsumo.TraCIException as exc:
+            self.errors.add(f"park {vid}: {exc}")
+
+    def router_vehicle(self, ids: list[str]) -> str | None:
+        """A taxi in the network, through which the rerouting engine's edge times are set."""
+        import libsumo
+
+        present = set(libsumo.vehicle.getIDList())
+        return next((v for v in ids if v in present), None)
