@@ -353,21 +353,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _error(message: str) -> None:
-    """One clean line on stderr, after whatever a progress bar left on the line."""
-    lead = "\r\033[K" if sys.stderr.isatty() else ""
+def _error(message: str, bars: bool) -> None:
+    """One clean line on stderr: in a terminal the line a progress bar left is cleared, in a log
+    (``bars``: progress was shown) the message starts a line of its own."""
+    lead = ("\r\033[K" if sys.stderr.isatty() else "\n") if bars else ""
     print(f"{lead}sumo-scaling: error: {message}", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    bars = not getattr(args, "quiet", True)
     try:
         args.func(args)
     except InputError as exc:
-        _error(str(exc))
+        _error(str(exc), bars)
         return EXIT_INPUT
     except OSError as exc:
-        _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "))
+        _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), bars)
         return EXIT_INPUT
     except KeyboardInterrupt:
         print("sumo-scaling: interrupted", file=sys.stderr)

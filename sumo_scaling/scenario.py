@@ -240,18 +240,17 @@ def run_scenario(
     return cal, written
 
 
-def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False) -> Path:
-    """The ``[simulate]`` sweep on the weight files a calibration wrote into ``out``."""
-    from .fleet.requests import build_requests, request_span
-    from .fleet.sweep import run_sweep
+def scenario_requests(sc: Scenario, network, begin_s: float | None, end_s: float | None):
+    """The requests of a scenario's sweep: its trips, cleaned by its ``[filter]`` and placed by
+    its ``[calibration]`` matching settings, as its calibration does (``None``: no bound)."""
+    from .fleet.requests import build_requests
 
-    spec = sc.sweep
-    net = network if network is not None else load_network(sc.network_file(progress))
-    requests, routes, _ = build_requests(
-        net,
+    spec = sc.sweep or SweepSpec((1,), ("free",), SimulationConfig())
+    return build_requests(
+        network,
         sc.trip_files,
-        spec.begin_s or 0.0,
-        spec.end_s or np.inf,
+        begin_s or 0.0,
+        np.inf if end_s is None else end_s,
         pool=sc.config.pool,
         demand_scale=spec.demand_scale,
         seed=spec.config.seed,
@@ -259,8 +258,17 @@ def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False)
         columns=sc.columns,
         trip_filter=sc.config.trip_filter,
         placement=sc.config.placement,
-        progress=progress,
     )
+
+
+def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False) -> Path:
+    """The ``[simulate]`` sweep on the weight files a calibration wrote into ``out``."""
+    from .fleet.requests import request_span
+    from .fleet.sweep import run_sweep
+
+    spec = sc.sweep
+    net = network if network is not None else load_network(sc.network_file(progress))
+    requests, routes, _ = scenario_requests(sc, net, spec.begin_s, spec.end_s)
     begin, end = request_span(requests, spec.config.drain_s)
     config = replace(
         spec.config,

@@ -301,3 +301,16 @@ def test_bad_simulate_section(tmp_path):
         bad = tmp_path / "bad_sim.toml"
         bad.write_text(head + "[simulate]\n" + line + "\n")
         _assert_clean_error(cli("run", bad), word)
+
+
+def test_error_stands_on_its_own_line_after_progress_bars(midtown_net, tmp_path):
+    header_only = tmp_path / "header.csv"
+    header_only.write_text(
+        "tpep_pickup_datetime,tpep_dropoff_datetime,trip_distance,pickup_longitude,"
+        "pickup_latitude,dropoff_longitude,dropoff_latitude\n"
+    )
+    proc = cli("calibrate", "--net", midtown_net, "--trips", header_only, "--out", tmp_path / "o")
+    assert proc.returncode == 2
+    last = proc.stderr.split("\n")[-2]  # the text ends with a newline
+    assert last == f"sumo-scaling: error: {header_only} holds no trip rows", proc.stderr
+    assert proc.stderr.endswith(last + "\n")

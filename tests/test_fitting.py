@@ -105,3 +105,26 @@ def test_solvers_agree_on_the_objective(method, solvers):
         r = a @ (np.nan_to_num(x, nan=1.0) * free) - t
         losses.append(np.sum(r**2) if method == "ssm" else np.sum(np.abs(r)))
     np.testing.assert_allclose(losses[0], losses[1], rtol=1e-4)
+
+
+def test_a_failed_fit_is_reported_and_falls_back_to_mfm(grid_net, tmp_path, monkeypatch):
+    from sumo_scaling.calibration import methods
+    from sumo_scaling.calibration.solvers import FitError
+
+    def fail(*args, **kw):
+        raise FitError("HiGHS failed: time limit reached")
+
+    monkeypatch.setattr(methods, "solve_absolute", fail)
+    net = load_network(grid_net)
+    cal, _ = _calibrate(grid_net, tmp_path, np.full(net.n_edges, 1.7), 200, methods=("mfm", "asm"))
+    failed = cal.summary["methods"]["asm"]["failed_fits"]
+    assert failed == [
+        {
+            "period_begin_s": float(cal.begin_s[0]),
+            "fold": -1,
+            "error": "HiGHS failed: time limit reached",
+            "fallback": "mfm",
+        }
+    ]
+    np.testing.assert_array_equal(cal.factors["asm"], cal.factors["mfm"])
+    assert "failed_fits" not in cal.summary["methods"]["mfm"]

@@ -367,3 +367,25 @@ def test_taxis_route_by_plain_astar_on_a_network_with_crossings(tmp_path):
     ratios, with_landmarks = _dispatched_route_ratios(net, tmp_path, meso=True)
     assert not with_landmarks
     assert max(ratios) < 1.0 + 1e-6
+
+
+def test_scenario_requests_use_the_scenarios_filter_and_matching(midtown_net, root, tmp_path):
+    from sumo_scaling.scenario import load_scenario, scenario_requests
+
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    net = load_network(midtown_net)
+
+    def requests(extra: str):
+        path = tmp_path / "s.toml"
+        path.write_text(
+            f'[network]\nnet = "{midtown_net}"\n[trips]\nfiles = ["{trips}"]\n'
+            f'[calibration]\nmethods = ["mfm"]\n{extra}\n[simulate]\nbegin = "21:00"\n'
+        )
+        return scenario_requests(load_scenario(path), net, BEGIN, END)
+
+    base, _, dropped = requests("")
+    slow, _, slow_dropped = requests("[filter]\nmax_path_speed_mph = 8.0")
+    near, _, near_dropped = requests("match_radius_m = 5.0")
+    assert slow_dropped["path_speed_above_max"] > dropped["path_speed_above_max"]
+    assert near_dropped["unmatched"] > dropped["unmatched"]
+    assert len(slow) < len(base) and len(near) < len(base)

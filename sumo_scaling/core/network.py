@@ -42,6 +42,14 @@ def sumo_binary(name: str) -> str:
     return found
 
 
+def _default_typemap() -> Path:
+    """SUMO's own OSM edge types (lanes, permissions, priorities and default speeds)."""
+    import sumo
+
+    path = Path(sumo.SUMO_HOME) / "data" / "typemap" / "osmNetconvert.typ.xml"
+    return require_file(path, "SUMO's OSM typemap (install eclipse-sumo)")
+
+
 def _sumo_version() -> str:
     out = subprocess.run([sumo_binary("netconvert"), "--version"], capture_output=True, text=True)
     return out.stdout.splitlines()[0] if out.stdout else ""
@@ -53,6 +61,7 @@ def build_network(
     config_file: str | Path | None = None,
     force: bool = False,
     progress: bool = False,
+    speeds_file: str | Path | None = None,
 ) -> Path:
     """Import an OSM file with netconvert, reusing the result while its inputs are unchanged.
 
@@ -69,6 +78,10 @@ def build_network(
         Rebuild even if the cached network matches.
     progress
         Say on stderr when netconvert runs (it takes seconds to minutes).
+    speeds_file
+        SUMO edge type file whose ``speed`` of each OSM highway type applies where a way has no
+        ``maxspeed`` tag, over SUMO's own typemap (whose defaults are those of roads outside
+        German towns); default: ``speeds.typ.xml`` beside the OSM file if present.
 
     Returns
     -------
@@ -79,13 +92,21 @@ def build_network(
         local = osm_file.parent / "netconvert.netccfg"
         config_file = local if local.is_file() else Path(__file__).parent / "netconvert.netccfg"
     config_file = require_file(config_file, "netconvert configuration")
+    if speeds_file is None and (osm_file.parent / "speeds.typ.xml").is_file():
+        speeds_file = osm_file.parent / "speeds.typ.xml"
+    type_files = (
+        []
+        if speeds_file is None
+        else [_default_typemap(), require_file(speeds_file, "speeds file")]
+    )
     if net_file is None:
         stem = osm_file.name.removesuffix(".gz").removesuffix(".osm")
         net_file = osm_file.parent / f"{stem}.net.xml.gz"
     net_file = Path(net_file)
     key_file = net_file.with_name(net_file.name + ".key")
     digest = hashlib.sha256()
-    for part in (osm_file.read_bytes(), config_file.read_bytes(), _sumo_version().encode()):
+    parts = [osm_file.read_bytes(), config_file.read_bytes(), _sumo_version().encode()]
+    for part in parts + [f.read_bytes() for f in type_files[1:]]:
         digest.update(hashlib.sha256(part).digest())
     key = digest.hexdigest()
     if not force and net_file.is_file() and key_file.is_file() and key_file.read_text() == key:
@@ -103,6 +124,8 @@ def build_network(
         str(tmp),
         "--no-warnings",
     ]
+    if type_files:
+        cmd += ["--type-files", ",".join(map(str, type_files))]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         tmp.unlink(missing_ok=True)

@@ -1,0 +1,141 @@
+"""Unit tests of pure functions: pooling, clock, error statistics, demand scaling, travel times,
+point-in-polygon and route end fractions."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sumo_scaling.calibration.periods import assign_periods
+from sumo_scaling.core.accuracy import error_stats
+from sumo_scaling.core.clock import parse_clock, seconds_of_day
+from sumo_scaling.core.errors import InputError
+from sumo_scaling.core.geojson import inside_rings
+from sumo_scaling.core.routing import end_fractions
+from sumo_scaling.core.weights import TravelTimes
+from sumo_scaling.fleet.demand import scale_demand
+from sumo_scaling.fleet.requests import request_span
+
+# Monday 2016-03-07 08:10, Saturday 2016-03-12 08:20, Tuesday 2016-03-08 23:59:59
+TIMES = np.array(["2016-03-07T08:10", "2016-03-12T08:20", "2016-03-08T23:59:59"], "datetime64[s]")
+
+
+def test_pooling_folds_days_by_time_of_day():
+    period, begin, day = assign_periods(TIMES, 30.0, "none")
+    assert day == np.datetime64("2016-03-07")
+    assert list(period) == [16, 5 * 48 + 16, 48 + 47]  # calendar periods from the first midnight
+    period, begin, _ = assign_periods(TIMES, 30.0, "weekdays")
+    assert list(period) == [16, -1, 47]  # Saturday is not pooled
+    assert list(begin[[0, 2]]) == [16 * 1800.0, 47 * 1800.0]
+    period, _, _ = assign_periods(TIMES, 30.0, "all")
+    assert list(period) == [16, 16, 47]
+    second, _ = seconds_of_day(TIMES, "weekdays")
+    assert list(second) == [8 * 3600 + 600, -1, 86399]
+
+
+def test_period_length_must_divide_the_day():
+    with pytest.raises(InputError, match="divide 1440"):
+        assign_periods(TIMES, 7.0)
+    with pytest.raises(InputError, match="unknown pool"):
+        seconds_of_day(TIMES, "weekends")
+
+
+def test_parse_clock():
+    assert parse_clock("08:30") == 30600.0
+    assert parse_clock("24:00") == 86400.0
+    assert parse_clock(120) == 120.0
+    for bad in ("8.30", "25:61", "noon", "", True):
+        with pytest.raises(InputError, match="HH:MM"):
+            parse_clock(bad, "--begin")
+
+
+def test_error_stats_by_hand():
+    s = error_stats(np.array([10.0, 20.0, 30.5, np.nan, 100.0]), np.array([10.0, 25, 30, 5, 0]))
+    # absolute errors 0, 5, 0.5, 100; the NaN prediction is left out
+    assert s["n"] == 4 and s["max_s"] == 100.0
+    assert s["p50_s"] == pytest.approx(2.75)
+    assert s["exact_share"] == 0.5
+    assert error_stats(np.array([np.nan]), np.array([1.0]))["p50_s"] is None
+
+
+def _trips(n=200):
+    rng = np.random.default_rng(0)
+    return pd.DataFrame(
+        {
+            "request_time_s": np.sort(rng.uniform(3600, 7200, n)),
+            "pickup_x": rng.uniform(0, 1000, n),
+            "pickup_y": rng.uniform(0, 1000, n),
+            "dropoff_x": rng.uniform(0, 1000, n),
+            "dropoff_y": rng.uniform(0, 1000, n),
+        }
+    )
+
+
+def test_scale_demand_keeps_time_of_day_and_window():
+    trips = _trips()
+    assert scale_demand(trips, 1.0, 3600, 7200) is trips
+    more = scale_demand(trips, 3.0, 3600, 7200, seed=1)
+    assert len(more) == 600
+    t = more.request_time_s.to_numpy()
+    assert (np.diff(t) >= 0).all() and t.min() >= 3600 and t.max() < 7200
+    # the hourly profile is kept: about a quarter of the requests in each quarter hour
+    quarters = np.histogram(t, bins=[3600, 4500, 5400, 6300, 7200])[0] / len(t)
+    expected = np.histogram(trips.request_time_s, bins=[3600, 4500, 5400, 6300, 7200])[0] / 200
+    np.testing.assert_allclose(quarters, expected, atol=0.05)
+    fewer = scale_demand(trips, 0.5, 3600, 7200)
+    assert len(fewer) == 100
+    with pytest.raises(InputError, match="demand scale"):
+        scale_demand(trips, 0.0, 3600, 7200)
+
+
+def test_request_span_covers_the_requests_and_the_drain():
+    trips = pd.DataFrame({"request_time_s": [75958.0, 76431.0]})
+    assert request_span(trips, 1800.0) == (75900.0, 78240.0)
+
+
+class _Net:
+    free_flow_time_s = np.array([10.0, 20.0])
+    n_edges = 2
+
+
+def test_travel_times_intervals():
+    tt = TravelTimes(
+        "x", np.array([100.0, 200.0]), np.array([200.0, 300.0]), np.array([[11, 40], [30, 21.0]])
+    )
+    assert tt.interval(99.0) == -1 and tt.interval(100.0) == 0 and tt.interval(299.9) == 1
+    np.testing.assert_array_equal(tt.at(50.0, _Net), [10.0, 20.0])  # outside: free flow
+    np.testing.assert_array_equal(tt.at(250.0, _Net), [30.0, 21.0])
+    assert tt.changes(0.0, 1000.0) == [100.0, 200.0, 300.0]
+    assert tt.changes(150.0, 250.0) == [200.0]
+    np.testing.assert_array_equal(tt.least(0.0, 1000.0, _Net), [10.0, 20.0])
+    np.testing.assert_array_equal(tt.least(150.0, 300.0, _Net), [11.0, 21.0])
+    free = TravelTimes.free_flow(_Net)
+    assert free.changes(0, 1e6) == [] and free.interval(5.0) == -1
+
+
+def test_inside_rings_with_a_hole():
+    square = np.array([[0, 0], [4, 0], [4, 4], [0, 4], [0, 0]], float)
+    hole = np.array([[1, 1], [3, 1], [3, 3], [1, 3], [1, 1]], float)
+    lon = np.array([0.5, 2.0, 3.5, 5.0, 2.0, -1.0])
+    lat = np.array([0.5, 2.0, 3.5, 2.0, 0.5, 2.0])
+    np.testing.assert_array_equal(
+        inside_rings([square, hole], lon, lat), [True, False, True, False, True, False]
+    )
+    # a triangle, against the half-planes that bound it
+    tri = np.array([[0, 0], [10, 0], [0, 10]], float)
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(-1, 11, 5000), rng.uniform(-1, 11, 5000)
+    want = (x > 0) & (y > 0) & (x + y < 10)
+    np.testing.assert_array_equal(inside_rings([tri], x, y), want)
+
+
+def test_end_fractions():
+    first, last = end_fractions(
+        np.array([100.0, 100.0]),
+        np.array([50.0, 100.0]),
+        np.array([25.0, 20.0]),
+        np.array([10.0, 70.0]),
+        np.array([False, True]),
+    )
+    # two edges: 75 of the first 100 m, 10 of the last 50 m; one edge: from 20 m to 70 m
+    np.testing.assert_allclose(first, [0.75, 0.8])
+    np.testing.assert_allclose(last, [0.2, 0.5])
