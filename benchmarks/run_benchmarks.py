@@ -123,6 +123,14 @@ def _best_time(fn, *args, repeat_below_s: float = 0.5, **kwargs):
     return best, out
 
 
+def _commit() -> str:
+    """The commit the benchmark runs on (``+`` if the work tree has changes)."""
+    git = ["git", "-C", str(ROOT)]
+    head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run([*git, "status", "--porcelain", "-uno"], capture_output=True, text=True)
+    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
 def bench_fit_periods(net) -> dict:
     """Per-period fit time of SSM and RSM on the real periods of the March weekday scenario."""
     cal = calibrate(
@@ -363,6 +371,8 @@ def main() -> None:
     result: dict = json.loads(previous.read_text()) if previous.is_file() else {}
     result["machine"] = {"python": platform.python_version(), "cpus": os.cpu_count()}
     result["date"] = time.strftime("%Y-%m-%d")
+    for section in sections:  # which code each section last ran on
+        result.setdefault("ran_on", {})[section] = {"commit": _commit(), "date": result["date"]}
     if "controller" in sections:
         result["controller"] = [bench_controller(net, f) for f in (1.0, 2.0)]
         print("controller", result["controller"], flush=True)

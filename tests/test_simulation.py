@@ -7,6 +7,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import replace
 
 import numpy as np
+import pandas as pd
 import pytest
 from synthetic import geo_grid
 
@@ -106,7 +107,7 @@ def test_rebalancing_moves_idle_taxis(setup, tmp_path, meso):
     res = _run(setup, tmp_path, f"rebalance{meso}", meso=meso, operator=op, fleet=40)
     k = res.kpis
     assert k["complete"] and k["rebalancing_moves"] > 0 and k["km"]["repositioning"] > 0
-    if meso:  # placeholder rides used to crash libsumo here
+    if meso:  # a placeholder ride within one meso segment would take its taxi off the network
         assert k["libsumo_errors"] == 0
     # a taxi that left the network is never given a request again
     assert not any("is not known" in m for m in k["libsumo_error_messages"])
@@ -118,7 +119,7 @@ def test_rebalancing_moves_idle_taxis(setup, tmp_path, meso):
 
 
 def test_run_from_midnight_serves_like_the_same_run_later(setup, tmp_path):
-    # SUMO's time 0 once left the meso taxis parked where they were inserted
+    # in meso a taxi whose first stop is on its insertion edge at time 0 must still leave it
     net, requests, routes = setup
     later = _run(setup, tmp_path, "later", meso=True, fleet=60).kpis
     shifted = requests.assign(request_time_s=requests.request_time_s - BEGIN)
@@ -389,3 +390,19 @@ def test_scenario_requests_use_the_scenarios_filter_and_matching(midtown_net, ro
     assert slow_dropped["path_speed_above_max"] > dropped["path_speed_above_max"]
     assert near_dropped["unmatched"] > dropped["unmatched"]
     assert len(slow) < len(base) and len(near) < len(base)
+
+
+def test_simulate_defaults_to_the_requests_span_and_drain(midtown_net, root, tmp_path):
+    from sumo_scaling.cli import main
+
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    out = tmp_path / "span"
+    args = ["simulate", "--net", str(midtown_net), "--trips", str(trips), "--fleet", "20"]
+    assert main([*args, "--speed-correction", "1", "--out", str(out), "-q"]) == 0
+    kpis = json.loads((out / "kpis.json").read_text())
+    requests = pd.read_parquet(out / "requests.parquet")
+    first, last = requests.request_time_s.min(), requests.request_time_s.max()
+    # the burst's pickups span 21:05:58-21:13:51: from its first minute to 30 min after its end
+    assert kpis["config"]["begin_s"] == 60 * (first // 60) == 21 * 3600 + 5 * 60
+    assert last + 1800 <= kpis["config"]["end_s"] < last + 1800 + 60
+    assert kpis["requests"] == len(requests) and kpis["assigned_at_end"] == 0
