@@ -84,8 +84,8 @@ class FitRunner:
         for method, solver in zip(job.methods, job.solvers):
             try:
                 fit = fit_period(method, job.problem, solver, self.rsm, self.seed, ssm)
-            except FitError as exc:
-                out.append(FitResult(method, job.period, job.fold, None, str(exc)))
+            except (FitError, ValueError, ArithmeticError) as exc:
+                out.append(FitResult(method, job.period, job.fold, None, f"{exc}"))
                 continue
             if method == "ssm":
                 ssm = fit

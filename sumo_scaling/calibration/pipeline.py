@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from ..core.accuracy import error_stats
 from ..core.errors import InputError
 from ..core.network import Network, load_network
-from ..core.placement import place_trips
+from ..core.placement import Placement, place_trips
 from ..core.trips import read_trips
 from .config import CalibrationConfig
 from .evaluation import assign_folds, held_out_times, in_sample_times
@@ -84,8 +84,68 @@ def calibrate(
         Show progress on stderr.
     """
     config = config.validated()
-    clock = time.perf_counter()
     net = network if isinstance(network, Network) else load_network(network)
+    placed, read = _read_and_place(net, trip_files, config, boundary, columns, progress)
+    trips = placed.trips
+    clock = time.perf_counter()
+    begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
+    folds = assign_folds(p_of_trip, config.folds, config.seed)
+    trips["period"] = p_of_trip
+    trips["fold"] = folds if config.folds else -1
+    edges = EdgeTerms.of(net, config.min_speed_kmh, config.cell_m)
+    problem = FitProblem(placed.route_matrix, trips.duration_s.to_numpy(), placed.od_key, edges)
+    rows_of = [np.flatnonzero(p_of_trip == p) for p in range(len(begin_s))]
+    solvers = {m: config.solver(m) for m in config.methods}
+    jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers)
+    fits, failures = _collect(jobs, FitRunner(config.rsm, config.seed + 1), config, progress)
+    read["timings_s"]["fit"] = time.perf_counter() - clock
+    factors, observed, methods = _evaluate(
+        config.methods, problem, trips, rows_of, folds, fits, failures, begin_s
+    )
+    summary = {
+        "n_trips_read": read["n_read"],
+        "n_trips_used": int(len(trips)),
+        "dropped": {k: int(v) for k, v in read["dropped"].items()},
+        "distance_offset": placed.distance_offset,
+        "n_periods": int(len(begin_s)),
+        "trips_per_period": {
+            "min": int(min(map(len, rows_of))),
+            "median": float(np.median([len(r) for r in rows_of])),
+            "max": int(max(map(len, rows_of))),
+        },
+        "observed_edges_per_period_median": float(np.median(observed.sum(axis=1))),
+        "simulated_day": str(read["day"]) if config.pool == "none" else f"pooled ({config.pool})",
+        "free_flow": error_stats(trips.free_flow_s.to_numpy(), problem.duration_s),
+        "methods": methods,
+        "config": config.as_dict(),
+        "timings_s": read["timings_s"],
+    }
+    return Calibration(
+        net,
+        config,
+        trips,
+        placed.route_matrix,
+        begin_s,
+        factors,
+        observed,
+        edges.cells,
+        edges.cell_ij,
+        read["day"],
+        summary,
+    )
+
+
+def _read_and_place(
+    net: Network,
+    trip_files,
+    config: CalibrationConfig,
+    boundary,
+    columns,
+    progress: bool,
+) -> tuple[Placement, dict]:
+    """The trips of the pooled days, cleaned and placed on the network, with their period's
+    begin (``period_begin_s``); and what reading them counted (rows, drops, day, timings)."""
+    clock = time.perf_counter()
     trips, dropped = read_trips(
         trip_files, net, boundary, columns, config.trip_filter, progress=progress
     )
@@ -101,49 +161,45 @@ def calibrate(
     placed = None
     if not trips.empty:
         placed = place_trips(net, trips, dropped, config.placement, config.trip_filter, progress)
-        trips = placed.trips
         timings.update(placed.timings_s)
-    if placed is None or trips.empty:
+    if placed is None or placed.trips.empty:
         raise InputError(
             f"no usable trips in {trip_files}: all {n_read} rows dropped ({_nonzero(dropped)})"
         )
+    return placed, {"n_read": n_read, "dropped": dropped, "day": day, "timings_s": timings}
 
-    clock = time.perf_counter()
-    begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
-    folds = assign_folds(p_of_trip, config.folds, config.seed)
-    trips["period"] = p_of_trip
-    trips["fold"] = folds if config.folds else -1
-    edges = EdgeTerms.of(net, config.min_speed_kmh, config.cell_m)
-    a, dur = placed.route_matrix, trips.duration_s.to_numpy()
-    problem = FitProblem(a, dur, placed.od_key, edges)
-    rows_of = [np.flatnonzero(p_of_trip == p) for p in range(len(begin_s))]
-    solvers = {m: config.solver(m) for m in config.methods}
-    jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers)
-    fits, failures = _collect(jobs, FitRunner(config.rsm, config.seed + 1), config, progress)
-    timings["fit"] = time.perf_counter() - clock
 
+def _evaluate(
+    methods: Sequence[str],
+    problem: FitProblem,
+    trips: pd.DataFrame,
+    rows_of: list[np.ndarray],
+    folds: np.ndarray,
+    fits: dict[tuple[str, int, int], Fit],
+    failures: dict[tuple[str, int, int], str],
+    begin_s: np.ndarray,
+) -> tuple[dict[str, np.ndarray], np.ndarray, dict]:
+    """Each method's factors (periods x edges), the edges routes used, and its error table;
+    adds the predicted times to ``trips``."""
+    a, dur, free = problem.routes, problem.duration_s, problem.edges.free_time_s
     factors: dict[str, np.ndarray] = {}
-    observed = np.zeros((len(begin_s), net.n_edges), bool)
-    methods_summary = {}
-    for method in config.methods:
+    observed = np.zeros((len(begin_s), problem.edges.n_edges), bool)
+    summary = {}
+    for method in methods:
         in_sample = [fits[(method, p, -1)] for p in range(len(begin_s))]
         x = factors[method] = np.vstack([fit.factor for fit in in_sample])
         observed |= np.vstack([fit.observed for fit in in_sample])
-        fold_factors = {(p, f): fit.factor for (m, p, f), fit in fits.items() if m == method}
-        fold_factors = {k: v for k, v in fold_factors.items() if k[1] >= 0}
-        in_s = in_sample_times(a, edges.free_time_s, rows_of, x)
-        held = held_out_times(a, edges.free_time_s, rows_of, folds, fold_factors)
+        by_fold = {(p, f): fit.factor for (m, p, f), fit in fits.items() if m == method and f >= 0}
+        in_s = in_sample_times(a, free, rows_of, x)
+        held = held_out_times(a, free, rows_of, folds, by_fold)
         trips[f"{method}_in_sample_s"] = in_s
         trips[f"{method}_held_out_s"] = held
-        methods_summary[method] = {
-            "in_sample": error_stats(in_s, dur),
-            "held_out": error_stats(held, dur),
-        }
+        summary[method] = {"in_sample": error_stats(in_s, dur), "held_out": error_stats(held, dur)}
         if method == "rsm":
             folds_chosen = [
                 fit.strength for (m, _, f), fit in fits.items() if m == method and f >= 0
             ]
-            methods_summary[method]["strength"] = {
+            summary[method]["strength"] = {
                 "in_sample_per_period": [fit.strength for fit in in_sample],
                 "held_out_folds_median": float(np.median(folds_chosen)) if folds_chosen else None,
             }
@@ -153,28 +209,8 @@ def calibrate(
             if m == method
         ]
         if failed:
-            methods_summary[method]["failed_fits"] = failed
-    summary = {
-        "n_trips_read": n_read,
-        "n_trips_used": int(len(trips)),
-        "dropped": {k: int(v) for k, v in dropped.items()},
-        "distance_offset": placed.distance_offset,
-        "n_periods": int(len(begin_s)),
-        "trips_per_period": {
-            "min": int(min(map(len, rows_of))),
-            "median": float(np.median([len(r) for r in rows_of])),
-            "max": int(max(map(len, rows_of))),
-        },
-        "observed_edges_per_period_median": float(np.median(observed.sum(axis=1))),
-        "simulated_day": str(day) if config.pool == "none" else f"pooled ({config.pool})",
-        "free_flow": error_stats(trips.free_flow_s.to_numpy(), dur),
-        "methods": methods_summary,
-        "config": config.as_dict(),
-        "timings_s": timings,
-    }
-    return Calibration(
-        net, config, trips, a, begin_s, factors, observed, edges.cells, edges.cell_ij, day, summary
-    )
+            summary[method]["failed_fits"] = failed
+    return factors, observed, summary
 
 
 def _collect(
