@@ -252,6 +252,8 @@ def bench_day(day_file, folds: int, tmp: Path) -> dict:
             str(day_file),
             "--boundary",
             str(BOUNDARY),
+            "--methods",
+            "mfm,ssm,asm",
             "--folds",
             str(folds),
             "--out",
