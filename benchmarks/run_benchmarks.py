@@ -7,6 +7,8 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 - ``fit``: fit time per period against trip count, per method and solver (the busiest period of
   the synthetic weekday below, its first n trips);
 - ``fit_periods``: SSM's and RSM's fit time on each real period of the March weekday scenario;
+- ``dense_period``: fit time per method on one dense period (70,000 trips drawn from the weekday
+  08:00-08:30 trips with 150 m jitter, most with an origin-destination pair of their own);
 - ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
   end through the CLI, wall time and peak memory;
 - ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
@@ -15,7 +17,7 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
   free-flow edge times or those of ``--fleet-weights``.
 
 Usage: ``python benchmarks/run_benchmarks.py
-[--sections match,route,fit,fit_periods,day,controller,fleet] [--day-folds 0,5]
+[--sections match,route,fit,fit_periods,dense_period,day,controller,fleet] [--day-folds 0,5]
 [--fleet-window 08:00-09:00] [--fleet-weights WEIGHTS.xml]``; sections not run keep their last
 result in the JSON file, and fleet rows of another mode, size, window or edge times stay too.
 """
@@ -129,6 +131,41 @@ def _commit() -> str:
     head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
     dirty = subprocess.run([*git, "status", "--porcelain", "-uno"], capture_output=True, text=True)
     return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
+def bench_dense_period(net, tmp: Path, n_drawn: int = 70_000, jitter_m: float = 150.0) -> dict:
+    """Fit time per method on one dense 30-minute period: ``n_drawn`` trips drawn from the
+    weekday trips of 08:00-08:30 with ``jitter_m`` jitter, so that most have an OD pair of
+    their own."""
+    records = pd.read_csv(MARCH)
+    pickup = pd.to_datetime(records.tpep_pickup_datetime)
+    morning = records[(pickup.dt.dayofweek < 5) & (pickup.dt.hour == 8) & (pickup.dt.minute < 30)]
+    path = tmp / "dense_period.csv.gz"
+    write_trips_csv(path, resample_trips(morning, n_drawn, jitter_m=jitter_m, time_jitter_s=0.0))
+    config = CalibrationConfig(methods=("mfm",), folds=0, jobs=1)
+    cal = calibrate(net, path, config, boundary=BOUNDARY)
+    rows = np.flatnonzero(cal.trips.period.to_numpy() == np.bincount(cal.trips.period).argmax())
+    key = (cal.trips.origin_edge + "|" + cal.trips.destination_edge).to_numpy()[rows]
+    edges = EdgeTerms.of(net, 1.609, 1000.0)
+    problem = FitProblem(cal.route_matrix[rows], cal.trips.duration_s.to_numpy()[rows], key, edges)
+    out = {
+        "drawn": n_drawn,
+        "jitter_m": jitter_m,
+        "trips": int(len(rows)),
+        "distinct_od_pairs": int(len(np.unique(key))),
+        "fit_s": {},
+    }
+    ssm = None
+    for method in ("mfm", "ssm", "asm", "rsm"):
+        clock = time.perf_counter()
+        fit = fit_period(method, problem, ssm=ssm)
+        out["fit_s"][method] = round(time.perf_counter() - clock, 2)
+        ssm = fit if method == "ssm" else ssm
+        print(f"  dense period {method}: {out['fit_s'][method]} s", flush=True)
+    out["fit_s_total"] = round(sum(out["fit_s"].values()), 2)
+    out["rsm_strength"] = float(fit.strength)
+    print("dense_period", out, flush=True)
+    return out
 
 
 def bench_fit_periods(net) -> dict:
@@ -406,6 +443,8 @@ def main() -> None:
             result["fit"] = bench_fit(net, day_file)
         if "fit_periods" in sections:
             result["fit_periods"] = bench_fit_periods(net)
+        if "dense_period" in sections:
+            result["dense_period"] = bench_dense_period(net, tmp)
         if "day" in sections:
             result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
             for r in result["day"]:
@@ -438,6 +477,13 @@ def print_table(result: dict) -> None:
             f"| fit per real period ({f['periods']} periods of the March weekday, median "
             f"{f['trips_per_period_median']} trips): RSM / SSM, total, median, max | "
             f"{f['rsm_over_ssm_total']}x, {f['rsm_over_ssm_median']}x, {f['rsm_over_ssm_max']}x |"
+        )
+    if "dense_period" in result:
+        d = result["dense_period"]
+        fits = ", ".join(f"{m} {v}" for m, v in d["fit_s"].items())
+        print(
+            f"| dense period, {d['trips']:,} trips ({d['distinct_od_pairs']:,} OD pairs): fit s "
+            f"{fits} | {d['fit_s_total']} s |"
         )
     for d in result.get("day", []):
         print(

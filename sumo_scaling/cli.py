@@ -23,7 +23,7 @@ EXAMPLES = """examples:
   sumo-scaling run scenarios/manhattan-2016-03.toml --out results/march
   sumo-scaling calibrate --net nets/manhattan/manhattan_highways_2019-10-26.osm.gz \\
       --trips trips.csv.gz --boundary nets/manhattan/manhattan-boundary.geojson --out results/cal
-  sumo-scaling simulate --net NET.net.xml.gz --weights results/cal/weights_rsm.xml \\
+  sumo-scaling simulate --net NET.net.xml.gz --weights results/cal/weights_rsm.xml.gz \\
       --trips trips.csv.gz --fleet 1500 --begin 08:00 --end 09:00 --out results/fleet
 """
 
@@ -124,7 +124,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         columns=_parse_pairs(args.columns, "--columns", "FIELD=COLUMN"),
         progress=not args.quiet,
     )
-    write_outputs(cal, args.out, plots=not args.no_plots)
+    write_outputs(cal, args.out, plots=not args.no_plots, progress=not args.quiet)
     _print_summary(cal.summary, Path(args.out))
 
 
@@ -308,8 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
         "simulate",
         help="AMoD taxi fleet in libsumo on a (calibrated) network",
         formatter_class=_Help,
-        epilog="example:\n  sumo-scaling simulate --net net.xml.gz --weights cal/weights_rsm.xml "
-        "--trips trips.csv --fleet 300 --out fleet",
+        epilog="example:\n  sumo-scaling simulate --net net.xml.gz --weights cal/weights_rsm.xml.gz"
+        " --trips trips.csv --fleet 300 --out fleet",
     )
     p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
     p.add_argument("--weights", help="weight file of a calibration (default: free flow)")

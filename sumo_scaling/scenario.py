@@ -31,7 +31,7 @@ from .core.errors import InputError, require_file
 from .core.network import build_network, load_network
 from .core.placement import PlacementOptions
 from .core.trips import TripFilter
-from .core.weights import TravelTimes
+from .core.weights import TravelTimes, weight_file_name
 from .fleet.operator import OperatorParams
 from .fleet.simulation import SimulationConfig
 
@@ -234,7 +234,7 @@ def run_scenario(
         net, sc.trip_files, sc.config, boundary=sc.boundary, columns=sc.columns, progress=progress
     )
     out = Path(out_dir or sc.out_dir)
-    written = write_outputs(cal, out, plots=plots)
+    written = write_outputs(cal, out, plots=plots, progress=progress)
     if sc.sweep is not None and simulate:
         written["sweep"] = run_scenario_sweep(sc, cal.network, out, progress)
     return cal, written
@@ -278,7 +278,7 @@ def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False)
     networks = [
         TravelTimes.free_flow(net)
         if name == "free"
-        else TravelTimes.from_weight_file(out / f"weights_{name}.xml", net, name)
+        else TravelTimes.from_weight_file(out / weight_file_name(name), net, name)
         for name in spec.networks
     ]
     run_sweep(

@@ -1,3 +1,4 @@
+import gzip
 import json
 import subprocess
 import sys
@@ -34,7 +35,7 @@ def _check_outputs(out, methods=("mfm", "ssm", "asm")):
     assert SUMMARY_KEYS <= set(summary)
     assert set(summary["timings_s"]) >= {"read", "match", "route", "fit", "write"}
     for m in methods:
-        assert (out / f"weights_{m}.xml").is_file()
+        assert (out / f"weights_{m}.xml.gz").is_file()
         assert (out / f"factors_{m}.parquet").is_file()
         assert set(summary["methods"][m]) == {"in_sample", "held_out"}
         assert set(summary["methods"][m]["held_out"]) == STAT_KEYS
@@ -220,7 +221,7 @@ def test_march_typical_weekday_scenario(root, tmp_path):
     assert summary["dropped"]["outside_pool_days"] > 0
     assert summary["distance_offset"]["within_250m"] >= 0.73
     assert summary["distance_offset"]["within_1km"] >= 0.923
-    text = (tmp_path / "march" / "weights_asm.xml").read_text()
+    text = gzip.decompress((tmp_path / "march" / "weights_asm.xml.gz").read_bytes()).decode()
     assert text.count("<interval ") == 48
     assert 'begin="84600.00" end="86400.00"' in text
 

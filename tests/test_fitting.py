@@ -6,7 +6,7 @@ from synthetic import make_trips
 from sumo_scaling.calibration.config import CalibrationConfig
 from sumo_scaling.calibration.methods import Fit, fill, fit_edges
 from sumo_scaling.calibration.pipeline import calibrate
-from sumo_scaling.calibration.problem import EdgeTerms, upper_bounds
+from sumo_scaling.calibration.problem import EdgeTerms, average_by_key, upper_bounds
 from sumo_scaling.core.network import load_network
 
 
@@ -128,3 +128,29 @@ def test_a_failed_fit_is_reported_and_falls_back_to_mfm(grid_net, tmp_path, monk
     ]
     np.testing.assert_array_equal(cal.factors["asm"], cal.factors["mfm"])
     assert "failed_fits" not in cal.summary["methods"]["mfm"]
+
+
+def test_normal_equations_reach_the_residual_forms_optimum(midtown_net, root, monkeypatch):
+    from sumo_scaling.calibration import solvers
+    from sumo_scaling.calibration.methods import used_columns
+    from sumo_scaling.calibration.rsm import RsmProblem
+
+    net = load_network(midtown_net)
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    cal = calibrate(net, trips, CalibrationConfig(methods=("mfm",), folds=0, jobs=1))
+    edges = EdgeTerms.of(net, 1.609, 1000.0)
+    a, t = average_by_key(cal.route_matrix, cal.trips.duration_s.to_numpy(), cal.trips.origin_edge)
+    _, m = used_columns(a, edges.free_time_s)
+
+    def solve(ratio: float) -> tuple[float, np.ndarray]:
+        """SSM's objective, and RSM's factors at λ = 100 (a strictly convex problem)."""
+        monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", ratio)
+        problem = RsmProblem(a, t, edges, kappa=0.1)
+        assert problem.normal == (ratio == 0.0)
+        x = problem.solve(0.0)
+        return float(np.sum((m @ x - t) ** 2)), problem.solve(100.0)
+
+    assert len(t) > 50
+    (ssm_exact, rsm_exact), (ssm_normal, rsm_normal) = solve(np.inf), solve(0.0)
+    np.testing.assert_allclose(ssm_normal, ssm_exact, rtol=1e-6)
+    np.testing.assert_allclose(rsm_normal, rsm_exact, rtol=1e-3)

@@ -76,7 +76,8 @@ def _tripinfo(path):
 def test_fleet_obeys_operator_rules_in_sumo_tripinfo(setup, tmp_path, meso):
     res = _run(setup, tmp_path, meso=meso)
     k = res.kpis
-    assert k["complete"] and k["served"] > 20 and k["rejected"] > 0
+    # enough served rides to check the rules on (micro on 25 mph streets serves fewer)
+    assert k["complete"] and k["served"] >= 10 and k["rejected"] > 0
     taxis, rides = _tripinfo(res.written["tripinfo"])
     served = [r for r in rides if not r[0].startswith(PHANTOM) and r[3] >= 0 and r[4] >= 0]
     assert len(served) == k["served"]

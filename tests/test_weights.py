@@ -85,7 +85,7 @@ def test_duarouter_accepts_weights_and_routes_change(grid_net, slow_east, tmp_pa
             grid_net,
             trips_file,
             tmp_path / f"{method}.rou.xml",
-            d / "out" / f"weights_{method}.xml",
+            d / "out" / f"weights_{method}.xml.gz",
         )
         assert scaled.keys() == free.keys()
         if method != "mfm":
@@ -98,7 +98,7 @@ def test_libsumo_loads_weights_into_adapted_traveltime(grid_net, slow_east):
     import libsumo
 
     cal, d = slow_east
-    begins, ends, times = read_weight_file(d / "out" / "weights_ssm.xml")
+    begins, ends, times = read_weight_file(d / "out" / "weights_ssm.xml.gz")
     np.testing.assert_allclose(begins, cal.begin_s)
     assert len(times[0]) == cal.network.n_edges
     libsumo.start(
@@ -107,7 +107,7 @@ def test_libsumo_loads_weights_into_adapted_traveltime(grid_net, slow_east):
             "-n",
             str(grid_net),
             "--weight-files",
-            str(d / "out" / "weights_ssm.xml"),
+            str(d / "out" / "weights_ssm.xml.gz"),
             "--no-step-log",
             "--no-warnings",
         ]
@@ -130,9 +130,9 @@ def test_rerun_gives_identical_bytes(grid_net, slow_east, tmp_path):
     again = calibrate(cal.network, d / "trips.csv", cal.config)
     write_outputs(again, tmp_path / "again", plots=True)
     for name in (
-        "weights_mfm.xml",
-        "weights_ssm.xml",
-        "weights_asm.xml",
+        "weights_mfm.xml.gz",
+        "weights_ssm.xml.gz",
+        "weights_asm.xml.gz",
         "factors_ssm.parquet",
         "trips.parquet",
     ):
@@ -155,7 +155,7 @@ def test_factor_table_agrees_with_the_weight_file_and_the_network(slow_east):
         "cells",
     ]
     assert len(t) == cal.network.n_edges * len(cal.begin_s)
-    begins, _, times = read_weight_file(d / "out" / "weights_ssm.xml")
+    begins, _, times = read_weight_file(d / "out" / "weights_ssm.xml.gz")
     in_file = [times[list(begins).index(b)][e] for b, e in zip(t.period_begin_s, t.edge_id)]
     np.testing.assert_allclose(t.traveltime_s, in_file, atol=5e-4)
     length = dict(zip(cal.network.edge_id, cal.network.length_m))

@@ -10,7 +10,8 @@ import numpy as np
 import pandas as pd
 
 from ..core.files import write_table, write_text_atomic
-from ..core.weights import write_weight_file
+from ..core.progress import status
+from ..core.weights import weight_file_name, write_weight_file
 from .pipeline import Calibration
 
 
@@ -38,15 +39,24 @@ def factor_table(cal: Calibration, method: str) -> pd.DataFrame:
     )
 
 
-def write_outputs(cal: Calibration, out_dir: str | Path, plots: bool = True) -> dict[str, Path]:
-    """Write weight files, factor and trip tables, plots and summary.json into ``out_dir``."""
+def write_outputs(
+    cal: Calibration, out_dir: str | Path, plots: bool = True, progress: bool = False
+) -> dict[str, Path]:
+    """Write weight files, factor and trip tables, plots and summary.json into ``out_dir``;
+    ``progress``: say first how many periods and edges each weight file holds."""
     clock = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    n_periods, n_edges = len(cal.begin_s), cal.network.n_edges
+    status(
+        progress,
+        f"write: {len(cal.config.methods)} weight files of {n_periods} periods x {n_edges} edges"
+        f" ({n_periods * n_edges:,} edge times each) into {out}",
+    )
     written: dict[str, Path] = {}
     for method in cal.config.methods:
         written[f"weights_{method}"] = write_weight_file(
-            out / f"weights_{method}.xml",
+            out / weight_file_name(method),
             method,
             cal.network.edge_id,
             cal.begin_s,

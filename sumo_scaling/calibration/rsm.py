@@ -11,7 +11,14 @@ import scipy.sparse as sp
 from .evaluation import assign_folds
 from .methods import Fit, fill, observed_fit, used_columns
 from .problem import EdgeTerms, FitProblem, average_by_key
-from .solvers import ClarabelQp, clarabel_bounded_lsq, residual_qp
+from .solvers import (
+    ClarabelQp,
+    bounds_qp,
+    clarabel_bounded_lsq,
+    normal_equations,
+    residual_qp,
+    use_normal_equations,
+)
 
 #: Duality-gap tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense
 #: periods of a Manhattan weekday, with about a fifth fewer solver iterations.
@@ -44,9 +51,10 @@ class RsmProblem:
 
     min ||m x - t||² + λ ||d x - e h||² + λ κ ||w_cell (h - η)||² over lo <= x <= hi: ``d x`` are
     the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them, ``η`` one
-    pace for the network. QP variables: x, h, η and the trip residuals r; the penalties go into the
-    quadratic form directly. λ = 0 is SSM's smaller QP in (x, r); solves at λ > 0 with the same
-    tolerance share one Clarabel setup.
+    pace for the network. QP variables: x, h, η and, unless observations outnumber edges (then
+    the trips enter through the normal equations), the trip residuals r; the penalties go into the
+    quadratic form directly. λ = 0 is SSM's QP; solves at λ > 0 with the same tolerance share one
+    Clarabel setup.
     """
 
     def __init__(self, a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms, kappa: float):
@@ -54,7 +62,8 @@ class RsmProblem:
         self.used, self.m = used_columns(a, edges.free_time_s)
         self.lo, self.hi = np.ones(len(self.used)), edges.upper[self.used]
         self.t = np.asarray(t_s, float)
-        self._quadratic: tuple[sp.csc_matrix, sp.csc_matrix] | None = None
+        self.normal = use_normal_equations(self.m)
+        self._quadratic: tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None] | None = None
         self._n_cells = 0
         self._qps: dict[float | None, ClarabelQp] = {}
 
@@ -63,12 +72,15 @@ class RsmProblem:
         if strength <= 0:
             x = clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
         else:
-            penalty, data = self._quadratic or self._build()
+            penalty, data, q = self._quadratic or self._build()
             if tol not in self._qps:
-                # the free variables between x and r: the cells' paces h and η
-                h_eta = self._n_cells + 1
-                self._qps[tol] = residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
-            x = self._qps[tol].solve((2.0 * strength * penalty + data).tocsc())
+                h_eta = self._n_cells + 1  # the cells' paces h and η
+                self._qps[tol] = (
+                    bounds_qp(self.lo, self.hi, "rsm", h_eta, tol)
+                    if self.normal
+                    else residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
+                )
+            x = self._qps[tol].solve((2.0 * strength * penalty + data).tocsc(), q)
         return np.clip(x[: len(self.used)], self.lo, self.hi)
 
     def fit(self, strength: float, tol: float | None = None) -> Fit:
@@ -76,7 +88,7 @@ class RsmProblem:
         x = self.solve(strength, tol)
         return fill(observed_fit(self.edges.n_edges, self.used, x, strength), self.edges)
 
-    def _build(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+    def _build(self) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None]:
         free_time_s, edge_cells, kappa = self.edges.free_time_s, self.edges.cells, self.kappa
         length_m = self.edges.length_m
         used, (n, k) = self.used, self.m.shape
@@ -88,7 +100,8 @@ class RsmProblem:
         w2 = b.T @ length**2
         dd = sp.diags(free_time_s[used])
         n_cells = self._n_cells = e.shape[1]
-        # ½ zᵀ p z for z = (x, h, η, r), upper triangle: the penalties' Hessian, then ||r||²
+        # ½ zᵀ p z, upper triangle: the penalties' Hessian in (x, h, η), then the trips' squares:
+        # in (x, r) as ||r||², or in x by the normal equations with their linear term q
         penalty = sp.bmat(
             [
                 [dd @ dd, -(dd @ e), None],
@@ -96,10 +109,18 @@ class RsmProblem:
                 [None, None, sp.csc_matrix([[kappa * w2.sum()]])],
             ]
         )
-        z = k + n_cells + 1
-        penalty = sp.triu(sp.block_diag([penalty, sp.csc_matrix((n, n))]), format="csc")
-        data = sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc")
-        self._quadratic = penalty, data
+        h_eta = n_cells + 1
+        if self.normal:
+            p_x, q_x = normal_equations(self.m, self.t)
+            penalty = sp.triu(penalty, format="csc")
+            data = sp.block_diag([p_x, sp.csc_matrix((h_eta, h_eta))], format="csc")
+            q = np.concatenate([q_x, np.zeros(h_eta)])
+        else:
+            penalty = sp.triu(sp.block_diag([penalty, sp.csc_matrix((n, n))]), format="csc")
+            z = k + h_eta
+            data = sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc")
+            q = None
+        self._quadratic = penalty, data, q
         return self._quadratic
 
 

@@ -17,6 +17,14 @@ SOLVERS = {
 DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm": "clarabel"}
 #: Above this many observations HiGHS's interior point beats its dual simplex (benchmark).
 HIGHS_IPM_ABOVE = 2000
+#: With more observations than this per used edge, SSM's and RSM's QPs are set up on the normal
+#: equations (variables: the edges only, whatever the number of trips) instead of with one
+#: residual per observation; the same optimum, about twice as fast on dense periods (benchmark).
+NORMAL_EQUATIONS_ABOVE = 1.0
+
+
+def use_normal_equations(m: sp.spmatrix) -> bool:
+    return m.shape[0] > NORMAL_EQUATIONS_ABOVE * m.shape[1]
 
 
 class FitError(RuntimeError):
@@ -103,11 +111,37 @@ def residual_qp(
     return ClarabelQp(a, np.concatenate([t, -lo, hi]), n, 2 * k, what, tol)
 
 
+def bounds_qp(
+    lo: np.ndarray, hi: np.ndarray, what: str, n_free: int = 0, tol: float | None = None
+) -> ClarabelQp:
+    """Constraints lo <= x <= hi over z = (x, ``n_free`` other variables)."""
+    k = len(lo)
+    eye_k = sp.identity(k, format="csc")
+    a = sp.vstack(
+        [
+            sp.hstack([-eye_k, sp.csc_matrix((k, n_free))]),
+            sp.hstack([eye_k, sp.csc_matrix((k, n_free))]),
+        ],
+        format="csc",
+    )
+    return ClarabelQp(a, np.concatenate([-lo, hi]), 0, 2 * k, what, tol)
+
+
+def normal_equations(m: sp.csr_matrix, t: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+    """||m x - t||² = xᵀ(mᵀm)x - 2(mᵀt)ᵀx + tᵀt: the Hessian 2mᵀm (upper triangle) and the
+    linear term -2mᵀt of its QP."""
+    return sp.triu(2.0 * (m.T @ m), format="csc"), -2.0 * (m.T @ t)
+
+
 def clarabel_bounded_lsq(
     m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float | None = None
 ):
-    """min ||r||^2 with r = m x - t, lo <= x <= hi, as a Clarabel QP in (x, r)."""
+    """min ||m x - t||² over lo <= x <= hi by Clarabel: on the normal equations when
+    observations outnumber edges, else as a QP in (x, r) with r = m x - t."""
     n, k = m.shape
+    if use_normal_equations(m):
+        p, q = normal_equations(m, t)
+        return bounds_qp(lo, hi, "ssm", tol=tol).solve(p, q)
     p = sp.block_diag([sp.csc_matrix((k, k)), 2.0 * sp.identity(n)], format="csc")
     return residual_qp(m, t, lo, hi, "ssm", tol=tol).solve(p)[:k]
 
@@ -125,7 +159,10 @@ class ClarabelQp:
         import clarabel
 
         self.a, self.b, self.what, self.tol = a, b, what, tol
-        self.cones = [clarabel.ZeroConeT(n_equal), clarabel.NonnegativeConeT(n_nonneg)]
+        self.n_equal, self.n_nonneg = n_equal, n_nonneg
+        self.cones = [clarabel.NonnegativeConeT(n_nonneg)]
+        if n_equal:
+            self.cones.insert(0, clarabel.ZeroConeT(n_equal))
         self.settings = clarabel.DefaultSettings()
         self.settings.verbose = False
         # supernodal factorisation: 5.5x faster than QDLDL on the densest period (benchmark);
@@ -136,18 +173,22 @@ class ClarabelQp:
             self.settings.tol_gap_abs = self.settings.tol_gap_rel = tol
         self._solver = None
 
-    def solve(self, p) -> np.ndarray:
+    def solve(self, p, q: np.ndarray | None = None) -> np.ndarray:
+        """The minimiser of ½ zᵀpz + qᵀz (``q`` zero if not given; it must not change between
+        solves of one instance)."""
         import clarabel
 
         if self._solver is not None and self._solver.is_data_update_allowed():
             self._solver.update(P=p)
         else:
-            q = np.zeros(p.shape[0])
-            self._solver = clarabel.DefaultSolver(p, q, self.a, self.b, self.cones, self.settings)
+            self._q = np.zeros(p.shape[0]) if q is None else q
+            self._solver = clarabel.DefaultSolver(
+                p, self._q, self.a, self.b, self.cones, self.settings
+            )
         sol = self._solver.solve()
         if str(sol.status) not in ("Solved", "AlmostSolved"):
             if self.tol is not None:
-                n_equal, n_nonneg = self.cones[0].dim, self.cones[1].dim
-                return ClarabelQp(self.a, self.b, n_equal, n_nonneg, self.what).solve(p)
+                fresh = ClarabelQp(self.a, self.b, self.n_equal, self.n_nonneg, self.what)
+                return fresh.solve(p, self._q)
             raise FitError(f"Clarabel ({self.what}): {sol.status}")
         return np.asarray(sol.x)

@@ -3,7 +3,10 @@ times per period, read back onto a network as :class:`TravelTimes`."""
 
 from __future__ import annotations
 
+import gzip
+import io
 import xml.etree.ElementTree as ET
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -26,12 +29,13 @@ def write_weight_file(
     """One ``<interval>`` per period with the travel time of every edge (``--weight-files``).
 
     ``traveltime_s`` has shape (periods, edges); begins are seconds from midnight of the
-    simulated day.
+    simulated day. A path ending in ``.gz`` is written gzip-compressed (with no name or time in
+    its header, so that the same times give the same bytes); sumo and duarouter read either.
     """
     quoted = [quoteattr(str(e)) for e in edge_id]
 
     def write(tmp: Path) -> None:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+        with _open_text(tmp, Path(path).name.endswith(".gz")) as fh:
             fh.write('<?xml version="1.0" encoding="UTF-8"?>\n')
             fh.write(
                 "<!-- travel times by sumo-scaling, for the weight-files option -->\n<meandata>\n"
@@ -53,28 +57,56 @@ def write_weight_file(
     return write_atomic(path, write)
 
 
+@contextmanager
+def _open_text(path: Path, compressed: bool):
+    """A UTF-8 text file, gzip-compressed without name or time in its header if ``compressed``."""
+    if not compressed:
+        with open(path, "w", encoding="utf-8", newline="\n") as fh:
+            yield fh
+        return
+    with (
+        open(path, "wb") as raw,
+        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz,
+        io.TextIOWrapper(gz, encoding="utf-8", newline="\n") as fh,
+    ):
+        yield fh
+
+
+def weight_file_name(method: str) -> str:
+    """The name of a method's weight file in a calibration's output directory."""
+    return f"weights_{method}.xml.gz"
+
+
 def read_weight_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict[str, float]]]:
     """Intervals of an edgeData file: begins, ends and per interval edge id -> traveltime."""
     path = require_file(path, "weight file")
     begins, ends, times = [], [], []
+    opener = gzip.open if path.name.endswith(".gz") else open
     try:
-        for _, el in ET.iterparse(path, events=("end",)):
-            if el.tag == "interval":
-                begins.append(float(el.get("begin")))
-                ends.append(float(el.get("end")))
-                times.append(
-                    {
-                        e.get("id"): float(e.get("traveltime"))
-                        for e in el.iter("edge")
-                        if e.get("traveltime") is not None
-                    }
-                )
-                el.clear()
-    except (ET.ParseError, TypeError, ValueError) as exc:
+        with opener(path, "rb") as fh:
+            events = list(_intervals(fh))
+    except (ET.ParseError, TypeError, ValueError, OSError, EOFError) as exc:
         raise InputError(f"{path} is not a readable edgeData weight file: {exc}") from None
+    for begin, end, interval in events:
+        begins.append(begin)
+        ends.append(end)
+        times.append(interval)
     if not begins:
         raise InputError(f"{path} holds no <interval>")
     return np.array(begins), np.array(ends), times
+
+
+def _intervals(fh):
+    """(begin, end, edge id -> traveltime) of each ``<interval>`` of an edgeData stream."""
+    for _, el in ET.iterparse(fh, events=("end",)):
+        if el.tag == "interval":
+            times = {
+                e.get("id"): float(e.get("traveltime"))
+                for e in el.iter("edge")
+                if e.get("traveltime") is not None
+            }
+            yield float(el.get("begin")), float(el.get("end")), times
+            el.clear()
 
 
 def traveltime_matrix(
@@ -116,7 +148,8 @@ class TravelTimes:
         cls, path: str | Path, network: Network, name: str | None = None
     ) -> TravelTimes:
         begins, ends, tt = traveltime_matrix(path, network)
-        return cls(name or Path(path).stem.removeprefix("weights_"), begins, ends, tt)
+        stem = Path(path).name.removesuffix(".gz").removesuffix(".xml")
+        return cls(name or stem.removeprefix("weights_"), begins, ends, tt)
 
     def interval(self, t: float) -> int:
         """Index of the interval containing ``t`` (-1: none, free flow)."""
