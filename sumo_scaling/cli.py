@@ -272,7 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="example:\n  sumo-scaling calibrate --net city.osm.gz --trips trips.csv --out cal",
     )
     p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
-    p.add_argument("--trips", required=True, nargs="+", help="CSV, CSV.gz or Parquet trip files")
+    p.add_argument(
+        "--trips", required=True, nargs="+", help="CSV, CSV.gz or Parquet trip files or globs"
+    )
     p.add_argument(
         "--methods", default=",".join(_CAL.methods), help=f"comma-separated, of {','.join(METHODS)}"
     )

@@ -156,3 +156,25 @@ def test_malformed_boundary_is_one_clear_error(tmp_path):
     bad.write_text('{"type": "Feature", "geometry": {"type": "MultiPolygon"}}')
     with pytest.raises(InputError, match=r"b.geojson: malformed GeoJSON polygon \(missing"):
         load_boundary(bad)
+
+
+def test_several_files_and_globs_read_like_one(good, tmp_path):
+    trips, net = good
+    path = tmp_path / "whole.csv"
+    trips.to_csv(path, index=False)
+    days = tmp_path / "month"
+    days.mkdir()
+    half = len(trips) // 2
+    trips.iloc[:half].to_csv(days / "day-01.csv", index=False)
+    trips.iloc[half:].to_csv(days / "day-02.csv.gz", index=False)
+    whole, dropped = read_trips(path, net)
+    for spec in ([days / "day-01.csv", days / "day-02.csv.gz"], str(days / "day-*.csv*")):
+        parts, parts_dropped = read_trips(spec, net)
+        assert parts.attrs["n_read"] == whole.attrs["n_read"]
+        np.testing.assert_array_equal(parts.duration_s, whole.duration_s)
+        assert parts_dropped == dropped
+    with pytest.raises(InputError, match=r"no trip file matches .*day-\*\.parquet"):
+        read_trips(str(days / "day-*.parquet"), net)
+    (days / "day-03.csv").write_text("not,a,trip,file\n1,2,3,4\n")
+    with pytest.raises(InputError, match=r"day-03\.csv: missing column"):
+        read_trips(str(days / "day-*.csv*"), net)

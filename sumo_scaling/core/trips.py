@@ -11,6 +11,7 @@ Every dropped row is counted under one reason, the first that applies, in this o
 from __future__ import annotations
 
 import csv
+import glob
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -220,6 +221,23 @@ def _clean_chunk(
     return out
 
 
+def expand_trip_files(paths: str | Path | Sequence[str | Path]) -> list[Path]:
+    """The files of ``paths``, each glob pattern (``*``, ``?``, ``[``) replaced by the files it
+    matches in name order; raises InputError naming a pattern that matches none."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    out: list[Path] = []
+    for path in map(str, paths):
+        if not any(c in path for c in "*?["):
+            out.append(Path(path))
+            continue
+        found = sorted(Path(p) for p in glob.glob(path))
+        if not found:
+            raise InputError(f"no trip file matches {path}")
+        out.extend(found)
+    return out
+
+
 def read_trips(
     paths: str | Path | Sequence[str | Path],
     network: Network,
@@ -234,7 +252,8 @@ def read_trips(
     Parameters
     ----------
     paths
-        One or several CSV (plain or .gz) or Parquet files.
+        One or several CSV (plain or .gz) or Parquet files, or glob patterns of them (a month
+        of daily files as ``trips/2016-03-*.csv.gz``).
     network
         The network the trips are placed on (its projection and extent).
     boundary
@@ -251,8 +270,7 @@ def read_trips(
         in degrees and network metres, ``source_row`` = file index * 1e10 + data row); ``dropped``
         counts rows per reason; ``trips.attrs["n_read"]`` counts rows read, malformed ones included.
     """
-    if isinstance(paths, (str, Path)):
-        paths = [paths]
+    paths = expand_trip_files(paths)
     mapping = dict(TLC_2016_COLUMNS)
     unknown = set(columns or {}) - set(mapping)
     if unknown:
