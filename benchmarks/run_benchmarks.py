@@ -139,7 +139,7 @@ def bench_dense_period(net, tmp: Path, n_drawn: int = 70_000, jitter_m: float = 
     their own."""
     records = pd.read_csv(MARCH)
     pickup = pd.to_datetime(records.tpep_pickup_datetime)
-    morning = records[(pickup.dt.dayofweek < 5) & (pickup.dt.hour == 8) & (pickup.dt.minute < 30)]
+    morning = records[(pickup.dt.day_of_week < 5) & (pickup.dt.hour == 8) & (pickup.dt.minute < 30)]
     path = tmp / "dense_period.csv.gz"
     write_trips_csv(path, resample_trips(morning, n_drawn, jitter_m=jitter_m, time_jitter_s=0.0))
     config = CalibrationConfig(methods=("mfm",), folds=0, jobs=1)

@@ -113,6 +113,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         seed=args.seed,
         jobs=args.jobs,
         solvers=_parse_pairs(args.solver, "--solver", "METHOD=SOLVER"),
+        cluster=args.cluster or "",
         rsm=replace(_CAL.rsm, strength=args.rsm_strength),
         trip_filter=replace(_CAL.trip_filter, timezone=args.timezone),
     )
@@ -132,6 +133,8 @@ def _cmd_run(args: argparse.Namespace) -> None:
     from .scenario import load_scenario, run_scenario
 
     sc = load_scenario(args.scenario)
+    if args.cluster:
+        sc.config = replace(sc.config, cluster=args.cluster).validated()
     out = Path(args.out) if args.out else sc.out_dir
     cal, written = run_scenario(
         sc, out, progress=not args.quiet, plots=not args.no_plots, simulate=not args.no_simulate
@@ -243,6 +246,14 @@ def _add_common(p: argparse.ArgumentParser, pool_help: str) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
+def _add_cluster(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cluster",
+        help="fit on a Dask cluster: tcp://HOST:PORT of a running scheduler, or local:N worker "
+        "processes (needs the cluster extra; default: local processes, --jobs)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sumo-scaling",
@@ -298,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
     p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
     p.add_argument("--jobs", type=int, default=_CAL.jobs, help="fit processes (0: one per core)")
+    _add_cluster(p)
     p.add_argument(
         "--solver",
         help="METHOD=SOLVER,...: ssm=clarabel|cvxpy|lsq, asm=highs|highs-ds|highs-ipm|cvxpy",
@@ -349,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario .toml (see scenarios/)")
     p.add_argument("--out", help="output directory (default: the scenario's)")
     p.add_argument("--no-simulate", action="store_true", help="skip the [simulate] sweep")
+    _add_cluster(p)
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_run)

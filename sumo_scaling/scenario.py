@@ -51,11 +51,12 @@ _PLACEMENT_KEYS = _names(PlacementOptions)
 _SECTIONS = {
     "network": {"osm", "net", "netconvert_config", "boundary"},
     "trips": {"files", "columns", "timezone"},
-    "calibration": (_names(CalibrationConfig) - {"trip_filter", "rsm", "placement"})
+    "calibration": (_names(CalibrationConfig) - {"trip_filter", "rsm", "placement", "cluster"})
     | set(_RSM_KEYS)
     | _PLACEMENT_KEYS,
     "filter": {f.name for f in fields(TripFilter)} - {"timezone"},
     "output": {"dir"},
+    "cluster": {"address"},
     "simulate": {"fleets", "networks", "begin", "end", "demand_scale"}
     | (_names(SimulationConfig) - {"fleet", "begin_s", "end_s", "operator"})
     | _names(OperatorParams),
@@ -188,6 +189,8 @@ def load_scenario(path: str | Path) -> Scenario:
     if "strengths" in rsm and not isinstance(rsm["strengths"], str):
         rsm["strengths"] = tuple(rsm["strengths"])
     placement = {key: cal.pop(key) for key in _PLACEMENT_KEYS if key in cal}
+    if "address" in doc.get("cluster", {}):
+        cal["cluster"] = str(doc["cluster"]["address"])
     flt = dict(doc.get("filter", {}))
     if "timezone" in trips:
         flt["timezone"] = trips["timezone"]

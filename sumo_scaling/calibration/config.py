@@ -6,6 +6,7 @@ import numbers
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 
+from ..core.cluster import check_address
 from ..core.errors import InputError
 from ..core.placement import PlacementOptions
 from ..core.trips import TripFilter
@@ -23,7 +24,9 @@ class CalibrationConfig:
     ``period_min``: ΔT_scale; ``cell_m``: Δs_cell of the fill (and of RSM's prior);
     ``min_speed_kmh``: S_min; ``folds``: held-out folds per period (0: none); ``pool``: days
     folded onto one (``none``, ``weekdays``, ``all``); ``jobs``: fit processes (0: one per core);
-    ``solvers``: method -> solver, others by :data:`DEFAULT_SOLVER`.
+    ``solvers``: method -> solver, others by :data:`DEFAULT_SOLVER`; ``cluster``: a Dask
+    scheduler's ``tcp://HOST:PORT`` or ``local:N`` to fit on (``""``: local processes, as
+    ``jobs`` says).
     """
 
     methods: tuple[str, ...] = METHODS
@@ -35,6 +38,7 @@ class CalibrationConfig:
     seed: int = 0
     jobs: int = 0
     solvers: Mapping[str, str] = field(default_factory=dict)
+    cluster: str = ""
     placement: PlacementOptions = PlacementOptions()
     rsm: RsmOptions = RsmOptions()
     trip_filter: TripFilter = TripFilter()
@@ -78,6 +82,8 @@ class CalibrationConfig:
         for name, (ok, rule) in rsm_rules.items():
             if not ok:
                 raise InputError(f"rsm_{name} must be {rule}, got {getattr(rsm, name)}")
+        if self.cluster:
+            check_address(self.cluster)
         for method, solver in self.solvers.items():
             if method not in SOLVERS or solver not in SOLVERS[method]:
                 raise InputError(f"unknown solver {solver!r} for {method!r}: {SOLVERS}")

@@ -8,12 +8,15 @@ import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
+import scipy.sparse as sp
 
+from ..core.cluster import connect, map_tasks
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
-from .problem import FitProblem
+from .problem import EdgeTerms, FitProblem
 from .rsm import RsmOptions, RsmProblem, choose_strength
 from .solvers import FitError
 
@@ -48,16 +51,20 @@ def fit_period(
 
 @dataclass(frozen=True)
 class FitJob:
-    """Fits of ``methods`` on the trips of one period and fold (fold -1: all of the period's)."""
+    """Fits of ``methods`` on the trips of one period and fold (fold -1: all of the period's):
+    their ``routes`` (trips x edges), ``duration_s`` and ``od_key``; the network's edge terms
+    travel apart, once per worker."""
 
     period: int
     fold: int
     methods: tuple[str, ...]
     solvers: tuple[str, ...]
-    problem: FitProblem
+    routes: sp.csr_matrix
+    duration_s: np.ndarray
+    od_key: np.ndarray
 
     def cost(self) -> float:
-        return self.problem.routes.nnz * sum(_COST[m] for m in self.methods)
+        return self.routes.nnz * sum(_COST[m] for m in self.methods)
 
 
 @dataclass(frozen=True)
@@ -78,12 +85,13 @@ class FitRunner:
     rsm: RsmOptions = RsmOptions()
     seed: int = 1
 
-    def run(self, job: FitJob) -> list[FitResult]:
+    def run(self, job: FitJob, edges: EdgeTerms) -> list[FitResult]:
         """The job's fits in order; RSM reuses SSM's fit when it chooses λ = 0."""
+        problem = FitProblem(job.routes, job.duration_s, job.od_key, edges)
         out, ssm = [], None
         for method, solver in zip(job.methods, job.solvers):
             try:
-                fit = fit_period(method, job.problem, solver, self.rsm, self.seed, ssm)
+                fit = fit_period(method, problem, solver, self.rsm, self.seed, ssm)
             except (FitError, ValueError, ArithmeticError) as exc:
                 out.append(FitResult(method, job.period, job.fold, None, f"{exc}"))
                 continue
@@ -115,25 +123,40 @@ def plan_jobs(
             subsets = [(-1, rows)] + [(f, rows[fold_of_trip[rows] != f]) for f in range(folds)]
             for f, train in subsets:
                 if len(train) and (f < 0 or len(train) < len(rows)):
+                    sub = problem.subset(train)
                     solver = tuple(solvers[m] for m in group)
-                    jobs.append(FitJob(p, f, group, solver, problem.subset(train)))
+                    jobs.append(FitJob(p, f, group, solver, sub.routes, sub.duration_s, sub.od_key))
     jobs.sort(key=lambda job: (-job.cost(), job.methods, job.period, job.fold))
     return jobs
 
 
 def run_jobs(
-    jobs: list[FitJob], runner: FitRunner, n_workers: int, progress: bool = False
+    jobs: list[FitJob],
+    runner: FitRunner,
+    edges: EdgeTerms,
+    n_workers: int = 0,
+    cluster: str = "",
+    progress: bool = False,
 ) -> Iterator[FitResult]:
-    """Every fit of ``jobs``, in ``n_workers`` processes (1: this one)."""
-    n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
+    """Every fit of ``jobs``: on the Dask cluster at ``cluster`` if given
+    (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local processes (0: one
+    per core; 1: this process)."""
     total = sum(len(job.methods) for job in jobs)
     with progress_bar(progress, "fit", " fits", total) as bar:
+        if cluster:
+            with connect(cluster) as client:
+                for i, results in map_tasks(client, runner.run, jobs, {"edges": edges}):
+                    yield from results
+                    bar.update(len(jobs[i].methods))
+            return
+        n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
         if n_workers <= 1:
             for job in jobs:
-                yield from runner.run(job)
+                yield from runner.run(job, edges)
                 bar.update(len(job.methods))
             return
+        run = partial(runner.run, edges=edges)
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("fork")) as pool:
-            for job, results in zip(jobs, pool.map(runner.run, jobs, chunksize=1)):
+            for job, results in zip(jobs, pool.map(run, jobs, chunksize=1)):
                 yield from results
                 bar.update(len(job.methods))

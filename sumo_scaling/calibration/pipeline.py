@@ -97,7 +97,8 @@ def calibrate(
     rows_of = [np.flatnonzero(p_of_trip == p) for p in range(len(begin_s))]
     solvers = {m: config.solver(m) for m in config.methods}
     jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers)
-    fits, failures = _collect(jobs, FitRunner(config.rsm, config.seed + 1), config, progress)
+    runner = FitRunner(config.rsm, config.seed + 1)
+    fits, failures = _collect(jobs, runner, edges, config, progress)
     read["timings_s"]["fit"] = time.perf_counter() - clock
     factors, observed, methods = _evaluate(
         config.methods, problem, trips, rows_of, folds, fits, failures, begin_s
@@ -214,17 +215,25 @@ def _evaluate(
 
 
 def _collect(
-    jobs: list[FitJob], runner: FitRunner, config: CalibrationConfig, progress: bool
+    jobs: list[FitJob],
+    runner: FitRunner,
+    edges: EdgeTerms,
+    config: CalibrationConfig,
+    progress: bool,
 ) -> tuple[dict[tuple[str, int, int], Fit], dict[tuple[str, int, int], str]]:
-    """Every fit by (method, period, fold); a failed fit falls back to MFM on its trips and its
-    solver's message is kept."""
-    problem_of = {(job.period, job.fold): job.problem for job in jobs}
+    """Every fit by (method, period, fold), in the jobs' order whatever order they finish in;
+    a failed fit falls back to MFM on its trips and its solver's message is kept."""
+    job_of = {(m, job.period, job.fold): job for job in jobs for m in job.methods}
+    done = {}
+    for res in run_jobs(jobs, runner, edges, config.jobs, config.cluster, progress):
+        done[(res.method, res.period, res.fold)] = res
     fits, failures = {}, {}
-    for res in run_jobs(jobs, runner, config.jobs, progress):
-        key = (res.method, res.period, res.fold)
+    for key, job in job_of.items():
+        res = done[key]
         if res.fit is None:
             failures[key] = res.error
-            fits[key] = fit_period("mfm", problem_of[(res.period, res.fold)])
+            trips = FitProblem(job.routes, job.duration_s, job.od_key, edges)
+            fits[key] = fit_period("mfm", trips)
         else:
             fits[key] = res.fit
     return fits, failures

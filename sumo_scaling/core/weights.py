@@ -66,7 +66,7 @@ def _open_text(path: Path, compressed: bool):
         return
     with (
         open(path, "wb") as raw,
-        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz,
+        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
         io.TextIOWrapper(gz, encoding="utf-8", newline="\n") as fh,
     ):
         yield fh

@@ -53,7 +53,7 @@ def resample_trips(
     drop = pd.to_datetime(records[cols["dropoff_time"]], format="ISO8601", errors="coerce")
     ok = pick.notna() & drop.notna()
     if weekdays_only:
-        ok &= pick.dt.dayofweek < 5
+        ok &= pick.dt.day_of_week < 5
     pool = np.flatnonzero(ok.to_numpy())
     if len(pool) == 0 or n_trips <= 0:
         raise InputError("no trips to resample from")

@@ -1,0 +1,80 @@
+"""Work on a Dask cluster (dask.distributed): a running scheduler, or local worker processes.
+
+``address`` is ``tcp://HOST:PORT`` of a scheduler started with ``dask scheduler`` (workers with
+``dask worker tcp://HOST:PORT``), or ``local:N`` for N worker processes on this machine. Without
+an address the caller keeps its own local default; nothing here is imported then.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+from .errors import InputError
+
+#: Seconds to reach a scheduler before giving up.
+CONNECT_TIMEOUT_S = 20
+
+
+def check_address(address: str) -> str:
+    """``address`` if it is ``tcp://HOST:PORT``, ``HOST:PORT`` or ``local:N``; else InputError."""
+    if address.startswith("local:"):
+        n = address.removeprefix("local:")
+        if not (n.isdigit() and int(n) >= 1):
+            raise InputError(f"cluster address {address!r}: local:N needs N >= 1 workers")
+    elif ":" not in address:
+        raise InputError(f"cluster address {address!r}: use tcp://HOST:PORT or local:N")
+    return address
+
+
+@contextmanager
+def connect(address: str) -> Iterator[Any]:
+    """A ``distributed.Client`` for ``address``, closed (with its local cluster) afterwards."""
+    try:
+        import distributed
+    except ImportError:
+        raise InputError(
+            f"--cluster {address} needs dask.distributed: pip install 'sumo-scaling[cluster]'"
+        ) from None
+    check_address(address)
+    cluster, target = None, address
+    if address.startswith("local:"):
+        cluster = target = distributed.LocalCluster(
+            n_workers=int(address.removeprefix("local:")),
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",
+        )
+    try:
+        client = distributed.Client(target, timeout=f"{CONNECT_TIMEOUT_S}s")
+    except (OSError, TimeoutError) as exc:
+        if cluster is not None:
+            cluster.close()
+        raise InputError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def map_tasks(
+    client: Any, fn: Callable, items: Sequence, shared: dict[str, Any]
+) -> Iterator[tuple[int, Any]]:
+    """``fn(item, **shared)`` for every item on the cluster, as ``(index, result)`` in the order
+    they finish; ``shared`` is sent to every worker once. A task whose worker dies is rerun by
+    Dask; one that cannot be run ends in InputError."""
+    import distributed
+
+    sent = {k: client.scatter(v, broadcast=True) for k, v in shared.items()}
+    futures = client.map(fn, list(items), pure=False, **sent)
+    index = {f.key: i for i, f in enumerate(futures)}
+    try:
+        for future in distributed.as_completed(futures):
+            yield index[future.key], future.result()
+    except distributed.client.FutureCancelledError as exc:
+        raise InputError(f"the Dask cluster cancelled a task: {exc}") from None
+    except distributed.scheduler.KilledWorker as exc:
+        raise InputError(f"Dask workers died running a task: {exc}") from None

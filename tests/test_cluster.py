@@ -1,0 +1,143 @@
+"""Fits on a real Dask cluster: a scheduler and two workers on loopback, started as a user would."""
+
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from synthetic import make_trips
+
+from sumo_scaling.calibration.config import CalibrationConfig
+from sumo_scaling.calibration.outputs import write_outputs
+from sumo_scaling.calibration.pipeline import calibrate
+from sumo_scaling.core.network import load_network
+
+distributed = pytest.importorskip("distributed", reason="dask.distributed: the cluster extra")
+DASK = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
+OUTPUTS = ("weights_mfm.xml.gz", "weights_ssm.xml.gz", "weights_rsm.xml.gz", "trips.parquet")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1."""
+    if DASK is None:
+        pytest.skip("the dask command is not installed")
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    port = address.rsplit(":", 1)[1]
+    procs = [
+        subprocess.Popen(
+            [DASK, "scheduler", "--host", "127.0.0.1", "--port", port, "--no-dashboard"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
+    for _ in range(2):
+        procs.append(
+            subprocess.Popen(
+                [DASK, "worker", address, "--nthreads", "1", "--no-dashboard"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
+    try:
+        client = distributed.Client(address, timeout="60s")
+        client.wait_for_workers(2, timeout=60)
+        client.close()
+        yield address
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def trips_file(grid_net, tmp_path_factory):
+    net = load_network(grid_net)
+    factor = np.where(net.centroid_xy[:, 0] > 450, 2.5, 1.2)
+    trips, _ = make_trips(grid_net, factor, 300, seed=3, noise_sd=0.1)
+    path = tmp_path_factory.mktemp("cluster") / "trips.csv"
+    trips.to_csv(path, index=False)
+    return path
+
+
+def _calibrate(grid_net, trips_file, out, cluster=""):
+    config = CalibrationConfig(methods=("mfm", "ssm", "rsm"), folds=3, jobs=1, cluster=cluster)
+    write_outputs(calibrate(load_network(grid_net), trips_file, config), out, plots=False)
+
+
+def test_a_dask_cluster_gives_the_local_runs_bytes(grid_net, trips_file, scheduler, tmp_path):
+    _calibrate(grid_net, trips_file, tmp_path / "local")
+    _calibrate(grid_net, trips_file, tmp_path / "dask", scheduler)
+    for name in OUTPUTS:
+        assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "local" / name).read_bytes()
+    client = distributed.Client(scheduler, timeout="30s")
+    try:
+        # the fits ran as tasks of this scheduler (FitRunner.run), on its two workers
+        prefixes = client.run_on_scheduler(
+            lambda dask_scheduler: list(dask_scheduler.task_prefixes)
+        )
+        assert "run" in prefixes, prefixes
+        assert len(client.scheduler_info()["workers"]) == 2
+    finally:
+        client.close()
+
+
+def test_an_unreachable_scheduler_is_one_line_in_time(grid_net, trips_file, tmp_path):
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    clock = time.monotonic()
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sumo_scaling.cli",
+            "calibrate",
+            "--net",
+            str(grid_net),
+            "--trips",
+            str(trips_file),
+            "--folds",
+            "0",
+            "--cluster",
+            address,
+            "--out",
+            str(tmp_path / "o"),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert time.monotonic() - clock < 30 + 15  # the connect timeout, plus the calibration's start
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("sumo-scaling: error: cannot reach the Dask scheduler at " + address)
+    assert not (tmp_path / "o").exists()
+
+
+def test_local_workers_and_the_scenario_key(grid_net, trips_file, tmp_path):
+    from sumo_scaling.core.errors import InputError
+    from sumo_scaling.scenario import load_scenario
+
+    _calibrate(grid_net, trips_file, tmp_path / "local")
+    _calibrate(grid_net, trips_file, tmp_path / "workers", "local:2")
+    for name in OUTPUTS:
+        assert (tmp_path / "workers" / name).read_bytes() == (
+            tmp_path / "local" / name
+        ).read_bytes()
+    head = f'[network]\nnet = "{grid_net}"\n[trips]\nfiles = ["{trips_file}"]\n'
+    good, bad = tmp_path / "good.toml", tmp_path / "bad.toml"
+    good.write_text(head + '[cluster]\naddress = "local:2"\n')
+    assert load_scenario(good).config.cluster == "local:2"
+    bad.write_text(head + '[cluster]\naddress = "my-laptop"\n')
+    with pytest.raises(InputError, match=r"bad\.toml: cluster address 'my-laptop'"):
+        load_scenario(bad)
