@@ -294,5 +294,6 @@ def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False)
         out / "simulation",
         correct_speeds=spec.correct_speeds,
         progress=progress,
+        cluster=sc.config.cluster,
     )
     return out / "simulation" / "sweep.csv"

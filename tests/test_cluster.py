@@ -141,3 +141,30 @@ def test_local_workers_and_the_scenario_key(grid_net, trips_file, tmp_path):
     bad.write_text(head + '[cluster]\naddress = "my-laptop"\n')
     with pytest.raises(InputError, match=r"bad\.toml: cluster address 'my-laptop'"):
         load_scenario(bad)
+
+
+def test_a_sweep_on_dask_workers_gives_the_local_bytes(midtown_net, root, tmp_path):
+    from sumo_scaling.core.weights import TravelTimes, write_weight_file
+    from sumo_scaling.fleet.requests import build_requests
+    from sumo_scaling.fleet.simulation import SimulationConfig
+    from sumo_scaling.fleet.sweep import run_sweep
+
+    net = load_network(midtown_net)
+    begin, end = 21 * 3600.0, 21 * 3600.0 + 900
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    requests, routes, _ = build_requests(net, trips, begin, end)
+    slow = write_weight_file(
+        tmp_path / "weights_slow.xml.gz",
+        "slow",
+        net.edge_id,
+        np.array([begin]),
+        900.0,
+        1.5 * net.free_flow_time_s[None, :],
+    )
+    networks = [TravelTimes.free_flow(net), TravelTimes.from_weight_file(slow, net)]
+    config = SimulationConfig(begin_s=begin, end_s=end)
+    for where, cluster in (("here", ""), ("dask", "local:2")):
+        run_sweep(net, requests, routes, config, [15], networks, tmp_path / where, cluster=cluster)
+    for name in ("sweep.csv", "replay.json", "free_15/kpis.json", "slow_15/requests.parquet"):
+        assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "here" / name).read_bytes()
+    assert (tmp_path / "dask" / "slow_15" / "tripinfo.xml").is_file()

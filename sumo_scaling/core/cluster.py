@@ -68,7 +68,8 @@ def map_tasks(
     Dask; one that cannot be run ends in InputError."""
     import distributed
 
-    sent = {k: client.scatter(v, broadcast=True) for k, v in shared.items()}
+    # unhashed: a second scatter of the same data must not share the key of a released first one
+    sent = {k: client.scatter(v, broadcast=True, hash=False) for k, v in shared.items()}
     futures = client.map(fn, list(items), pure=False, **sent)
     index = {f.key: i for i, f in enumerate(futures)}
     try:

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import tempfile
 from collections.abc import Sequence
-from dataclasses import replace
+from contextlib import ExitStack
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pandas as pd
 import scipy.sparse as sp
 
-from ..core.files import write_table, write_text_atomic
+from ..core.cluster import connect, map_tasks
+from ..core.files import write_atomic, write_table, write_text_atomic
 from ..core.network import Network
 from ..core.weights import TravelTimes
 from .plots import plot_fleet_sweep
@@ -47,6 +51,52 @@ def corrected_config(
     return replace(config, speed_correction=round(factor, 4)), report
 
 
+@dataclass(frozen=True)
+class SweepRun:
+    """One run of a sweep: a network's edge times and the config (fleet size, correction)."""
+
+    traveltimes: TravelTimes
+    config: SimulationConfig
+
+    @property
+    def name(self) -> str:
+        return f"{self.traveltimes.name}_{self.config.fleet}"
+
+
+@dataclass(frozen=True)
+class SweepInputs:
+    """What every run of a sweep shares (sent to each Dask worker once), with the network file's
+    bytes for a worker that does not see the file."""
+
+    network: Network
+    requests: pd.DataFrame
+    route_matrix: sp.csr_matrix
+    network_file: bytes = b""
+
+    def local_network(self, work: Path) -> Network:
+        if self.network.path.is_file() or not self.network_file:
+            return self.network
+        path = work / self.network.path.name
+        path.write_bytes(self.network_file)
+        return dataclasses.replace(self.network, path=path)
+
+
+def _correct(tt: TravelTimes, base: SimulationConfig, inputs: SweepInputs) -> tuple:
+    with tempfile.TemporaryDirectory(prefix="sumo-scaling-net-") as work:
+        net = inputs.local_network(Path(work))
+        return corrected_config(net, inputs.requests, tt, base)
+
+
+def _simulate_files(run: SweepRun, inputs: SweepInputs) -> tuple[dict, dict[str, bytes]]:
+    """A run's KPIs and the bytes of every file it writes (for a worker without the caller's
+    disk)."""
+    with tempfile.TemporaryDirectory(prefix="sumo-scaling-run-") as work:
+        net = inputs.local_network(Path(work))
+        out = Path(work) / "out"
+        res = simulate(net, inputs.requests, inputs.route_matrix, run.config, run.traveltimes, out)
+        return res.kpis, {name: path.read_bytes() for name, path in res.written.items()}
+
+
 def run_sweep(
     network: Network,
     requests: pd.DataFrame,
@@ -57,54 +107,97 @@ def run_sweep(
     out_dir: str | Path,
     correct_speeds: bool = True,
     progress: bool = False,
+    cluster: str = "",
 ) -> pd.DataFrame:
     """Simulate every fleet size on every network; writes ``sweep.csv``, ``sweep.parquet``,
-    ``fleet_sweep.png``, ``replay.json`` and one directory of results per run."""
+    ``fleet_sweep.png``, ``replay.json`` and one directory of results per run.
+
+    With ``cluster`` (see :func:`sumo_scaling.core.cluster.connect`) the speed corrections and
+    then the runs are Dask tasks, one SUMO process each (workers need ``--nthreads 1``: libsumo
+    runs one simulation per process); their files come back to ``out_dir``.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows, replays = [], []
-    for tt in traveltimes:
-        config = base
+    replays, configs = [], {tt.name: base for tt in traveltimes}
+    with ExitStack() as stack:
+        client = stack.enter_context(connect(cluster)) if cluster else None
+        inputs = SweepInputs(network, requests, route_matrix)
+        if client is not None:
+            inputs = replace(inputs, network_file=Path(network.path).read_bytes())
         if correct_speeds:
-            config, report = corrected_config(network, requests, tt, base)
-            replays.append(report)
-        for fleet in fleets:
-            res = simulate(
-                network,
-                requests,
-                route_matrix,
-                replace(config, fleet=int(fleet)),
-                tt,
-                out / f"{tt.name}_{int(fleet)}",
-                progress=progress,
-            )
-            k = res.kpis
-            rows.append(
-                {
-                    "network": tt.name,
-                    "fleet": int(fleet),
-                    "mode": k["mode"],
-                    "complete": k["complete"],
-                    "requests": k["requests"],
-                    "served": k["served"],
-                    "served_share": k["served_share"],
-                    "profit_usd": k["profit_usd"],
-                    "wait_mean_s": k["waiting_s"]["mean"],
-                    "wait_median_s": k["waiting_s"]["median"],
-                    "wait_p90_s": k["waiting_s"]["p90"],
-                    "km_driven": k["km"]["driven"],
-                    "km_occupied": k["km"]["occupied"],
-                    "km_repositioning": k["km"]["repositioning"],
-                    "utilisation": k["utilisation"],
-                    "speed_correction": config.speed_correction,
-                    "teleports": k["teleports"],
-                    "libsumo_errors": k["libsumo_errors"],
-                }
-            )
-    table = pd.DataFrame(rows)
+            corrected = _each(client, _correct, list(traveltimes), {"base": base, "inputs": inputs})
+            for tt, (config, report) in zip(traveltimes, corrected):
+                configs[tt.name] = config
+                replays.append(report)
+        runs = [
+            SweepRun(tt, replace(configs[tt.name], fleet=int(fleet)))
+            for tt in traveltimes
+            for fleet in fleets
+        ]
+        if client is None:
+            kpis = [
+                simulate(
+                    network,
+                    requests,
+                    route_matrix,
+                    r.config,
+                    r.traveltimes,
+                    out / r.name,
+                    progress=progress,
+                ).kpis
+                for r in runs
+            ]
+        else:
+            kpis = []
+            for run, (k, files) in zip(
+                runs, _each(client, _simulate_files, runs, {"inputs": inputs})
+            ):
+                for name, path in _run_files(out / run.name).items():
+                    if name in files:
+                        write_atomic(path, lambda tmp, data=files[name]: tmp.write_bytes(data))
+                kpis.append(k)
+    table = pd.DataFrame([_row(run, k) for run, k in zip(runs, kpis)])
     write_text_atomic(out / "sweep.csv", table.to_csv(index=False))
     write_table(out / "sweep.parquet", table)
     if replays:
         write_text_atomic(out / "replay.json", json.dumps(replays, indent=2) + "\n")
     plot_fleet_sweep(table, out / "fleet_sweep.png")
     return table
+
+
+def _each(client, fn, items: list, shared: dict) -> list:
+    """``fn(item, **shared)`` for every item, in order: here, or as tasks on ``client``."""
+    if client is None:
+        return [fn(item, **shared) for item in items]
+    done = dict(map_tasks(client, fn, items, shared))
+    return [done[i] for i in range(len(items))]
+
+
+def _run_files(run_dir: Path) -> dict[str, Path]:
+    """Where a run's files go, by the keys of ``SimulationResult.written``."""
+    names = ("kpis.json", "requests.parquet", "vehicles.parquet", "timing.json", "tripinfo.xml")
+    return {name.split(".")[0]: run_dir / name for name in names}
+
+
+def _row(run: SweepRun, k: dict) -> dict:
+    """The sweep table's row of one run."""
+    return {
+        "network": run.traveltimes.name,
+        "fleet": run.config.fleet,
+        "mode": k["mode"],
+        "complete": k["complete"],
+        "requests": k["requests"],
+        "served": k["served"],
+        "served_share": k["served_share"],
+        "profit_usd": k["profit_usd"],
+        "wait_mean_s": k["waiting_s"]["mean"],
+        "wait_median_s": k["waiting_s"]["median"],
+        "wait_p90_s": k["waiting_s"]["p90"],
+        "km_driven": k["km"]["driven"],
+        "km_occupied": k["km"]["occupied"],
+        "km_repositioning": k["km"]["repositioning"],
+        "utilisation": k["utilisation"],
+        "speed_correction": run.config.speed_correction,
+        "teleports": k["teleports"],
+        "libsumo_errors": k["libsumo_errors"],
+    }
