@@ -76,18 +76,23 @@ def _calibrate(grid_net, trips_file, out, cluster=""):
     write_outputs(calibrate(load_network(grid_net), trips_file, config), out, plots=False)
 
 
-def test_a_dask_cluster_gives_the_local_runs_bytes(grid_net, trips_file, scheduler, tmp_path):
+def test_a_dask_cluster_gives_the_local_runs_bytes(
+    grid_net, trips_file, scheduler, tmp_path, monkeypatch
+):
+    from sumo_scaling.core import placement
+
     _calibrate(grid_net, trips_file, tmp_path / "local")
+    monkeypatch.setattr(placement, "CHUNK_TRIPS", 70)  # trips matched and routed in 5 tasks
     _calibrate(grid_net, trips_file, tmp_path / "dask", scheduler)
     for name in OUTPUTS:
         assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "local" / name).read_bytes()
     client = distributed.Client(scheduler, timeout="30s")
     try:
-        # the fits ran as tasks of this scheduler (FitRunner.run), on its two workers
+        # placing and fitting ran as tasks of this scheduler, on its two workers
         prefixes = client.run_on_scheduler(
             lambda dask_scheduler: list(dask_scheduler.task_prefixes)
         )
-        assert "run" in prefixes, prefixes
+        assert {"run", "place_chunk"} <= set(prefixes), prefixes
         assert len(client.scheduler_info()["workers"]) == 2
     finally:
         client.close()

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from ..core.accuracy import error_stats
 from ..core.errors import InputError
 from ..core.network import Network, load_network
-from ..core.placement import Placement, place_trips
+from ..core.placement import Placement, place_trips, place_trips_on
 from ..core.trips import read_trips
 from .config import CalibrationConfig
 from .evaluation import assign_folds, held_out_times, in_sample_times
@@ -161,7 +161,8 @@ def _read_and_place(
     trips = trips[period >= 0].reset_index(drop=True)
     placed = None
     if not trips.empty:
-        placed = place_trips(net, trips, dropped, config.placement, config.trip_filter, progress)
+        args = (net, trips, dropped, config.placement, config.trip_filter, progress)
+        placed = place_trips_on(config.cluster, *args) if config.cluster else place_trips(*args)
         timings.update(placed.timings_s)
     if placed is None or placed.trips.empty:
         raise InputError(

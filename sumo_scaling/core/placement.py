@@ -36,15 +36,38 @@ class Placement:
     ``trips`` keeps the placed rows and adds ``network_distance_m``, ``origin_edge``,
     ``origin_pos_m``, ``destination_edge``, ``destination_pos_m`` and ``free_flow_s``;
     ``route_matrix`` (trips x edges) holds the share of every edge each route drives; ``od_key``
-    numbers the origin-destination edge pairs; ``distance_offset`` compares route and recorded
-    distances; ``timings_s`` has ``match`` and ``route``.
+    numbers the origin-destination edge pairs; ``offset_m`` is |route − recorded distance| of
+    every routed trip (those the path-speed rule dropped too); ``timings_s`` has ``match`` and
+    ``route``.
     """
 
     trips: pd.DataFrame
     route_matrix: sp.csr_matrix
     od_key: np.ndarray
-    distance_offset: dict
+    offset_m: np.ndarray
     timings_s: dict
+
+    @property
+    def distance_offset(self) -> dict:
+        """Shares of the routed trips within 250 m and 1 km of their recorded distance."""
+        off, n = self.offset_m, len(self.offset_m)
+        return {
+            "within_250m": round(float(np.mean(off <= 250)), 4) if n else None,
+            "within_1km": round(float(np.mean(off <= 1000)), 4) if n else None,
+            "n": int(n),
+        }
+
+    @classmethod
+    def joined(cls, parts: list[Placement]) -> Placement:
+        """The placements of consecutive chunks of trips as one."""
+        timings = {k: sum(p.timings_s[k] for p in parts) for k in ("match", "route")}
+        return cls(
+            pd.concat([p.trips for p in parts], ignore_index=True),
+            sp.vstack([p.route_matrix for p in parts], format="csr"),
+            np.concatenate([p.od_key for p in parts]),
+            np.concatenate([p.offset_m for p in parts]),
+            timings,
+        )
 
 
 def place_trips(
@@ -79,11 +102,6 @@ def place_trips(
     timings["route"] = time.perf_counter() - clock
     dropped["unroutable"] = int((~routes.ok).sum())
     offset = np.abs(routes.distance_m - trips.distance_m.to_numpy())[routes.ok]
-    distance_offset = {
-        "within_250m": round(float(np.mean(offset <= 250)), 4) if len(offset) else None,
-        "within_1km": round(float(np.mean(offset <= 1000)), 4) if len(offset) else None,
-        "n": int(len(offset)),
-    }
     with np.errstate(invalid="ignore", divide="ignore"):
         path_speed = routes.distance_m / trips.duration_s.to_numpy()
     too_fast = routes.ok & (path_speed > trip_filter.max_path_speed_mph * MPH_TO_MPS)
@@ -98,4 +116,42 @@ def place_trips(
     a = routes.matrix(net.n_edges, use)
     trips["free_flow_s"] = a @ net.free_flow_time_s
     od_key = routes.origin[use] * net.n_edges + routes.destination[use]
-    return Placement(trips, a, od_key, distance_offset, timings)
+    return Placement(trips, a, od_key, offset, timings)
+
+
+#: Trips per task when placing on a Dask cluster.
+CHUNK_TRIPS = 50_000
+
+
+def place_trips_on(
+    cluster: str,
+    net: Network,
+    trips: pd.DataFrame,
+    dropped: Counter,
+    options: PlacementOptions = PlacementOptions(),
+    trip_filter: TripFilter = TripFilter(),
+    progress: bool = False,
+    chunk_trips: int | None = None,
+) -> Placement:
+    """:func:`place_trips` in chunks of ``chunk_trips`` trips (default :data:`CHUNK_TRIPS`), as
+    tasks on the Dask cluster at ``cluster`` (the network sent to each worker once); the same
+    result as in one piece."""
+    from .cluster import connect, map_tasks
+
+    chunk_trips = chunk_trips or CHUNK_TRIPS
+    chunks = [trips.iloc[i : i + chunk_trips] for i in range(0, len(trips), chunk_trips)]
+    shared = {"net": net, "options": options, "trip_filter": trip_filter}
+    parts: dict[int, tuple[Placement, Counter]] = {}
+    status(progress, f"match and route: {len(trips)} trips in {len(chunks)} tasks on {cluster}")
+    with connect(cluster) as client:
+        parts.update(map_tasks(client, _place_chunk, chunks, shared))
+    for i in range(len(chunks)):
+        for reason, n in parts[i][1].items():
+            dropped[reason] = dropped.get(reason, 0) + n
+    return Placement.joined([parts[i][0] for i in range(len(chunks))])
+
+
+def _place_chunk(trips, net, options, trip_filter) -> tuple[Placement, Counter]:
+    dropped: Counter = Counter()
+    placed = place_trips(net, trips.reset_index(drop=True), dropped, options, trip_filter)
+    return placed, dropped
