@@ -3,10 +3,11 @@ process or in worker processes."""
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing as mp
 import os
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from functools import partial
 
@@ -51,20 +52,37 @@ def fit_period(
 
 @dataclass(frozen=True)
 class FitJob:
-    """Fits of ``methods`` on the trips of one period and fold (fold -1: all of the period's):
-    their ``routes`` (trips x edges), ``duration_s`` and ``od_key``; the network's edge terms
-    travel apart, once per worker."""
+    """Fits of ``methods`` on the trips ``rows`` of one period and fold (fold -1: all of the
+    period's trips); ``nnz``: their routes' nonzeros, for the cost."""
 
     period: int
     fold: int
     methods: tuple[str, ...]
     solvers: tuple[str, ...]
+    rows: np.ndarray
+    nnz: int
+
+    def cost(self) -> float:
+        return self.nnz * sum(_COST[m] for m in self.methods)
+
+
+@dataclass(frozen=True)
+class FitTask:
+    """A job with its trips' ``routes``, ``duration_s`` and ``od_key``: what goes to a worker
+    (the network's edge terms travel apart, once per worker)."""
+
+    job: FitJob
     routes: sp.csr_matrix
     duration_s: np.ndarray
     od_key: np.ndarray
 
-    def cost(self) -> float:
-        return self.routes.nnz * sum(_COST[m] for m in self.methods)
+    @classmethod
+    def of(cls, job: FitJob, trips: FitProblem) -> FitTask:
+        sub = trips.subset(job.rows)
+        return cls(job, sub.routes, sub.duration_s, sub.od_key)
+
+    def problem(self, edges: EdgeTerms) -> FitProblem:
+        return FitProblem(self.routes, self.duration_s, self.od_key, edges)
 
 
 @dataclass(frozen=True)
@@ -85,9 +103,9 @@ class FitRunner:
     rsm: RsmOptions = RsmOptions()
     seed: int = 1
 
-    def run(self, job: FitJob, edges: EdgeTerms) -> list[FitResult]:
+    def run(self, task: FitTask, edges: EdgeTerms) -> list[FitResult]:
         """The job's fits in order; RSM reuses SSM's fit when it chooses λ = 0."""
-        problem = FitProblem(job.routes, job.duration_s, job.od_key, edges)
+        job, problem = task.job, task.problem(edges)
         out, ssm = [], None
         for method, solver in zip(job.methods, job.solvers):
             try:
@@ -117,15 +135,16 @@ def plan_jobs(
     groups = [(m,) for m in methods]
     if {"ssm", "rsm"} <= set(methods) and solvers["ssm"] == "clarabel":
         groups = [g for g in groups if g[0] not in ("ssm", "rsm")] + [("ssm", "rsm")]
+    row_nnz = np.diff(problem.routes.indptr)
     jobs = []
     for group in groups:
         for p, rows in enumerate(rows_of_period):
             subsets = [(-1, rows)] + [(f, rows[fold_of_trip[rows] != f]) for f in range(folds)]
             for f, train in subsets:
                 if len(train) and (f < 0 or len(train) < len(rows)):
-                    sub = problem.subset(train)
                     solver = tuple(solvers[m] for m in group)
-                    jobs.append(FitJob(p, f, group, solver, sub.routes, sub.duration_s, sub.od_key))
+                    nnz = int(row_nnz[train].sum())
+                    jobs.append(FitJob(p, f, group, solver, train, nnz))
     jobs.sort(key=lambda job: (-job.cost(), job.methods, job.period, job.fold))
     return jobs
 
@@ -133,30 +152,42 @@ def plan_jobs(
 def run_jobs(
     jobs: list[FitJob],
     runner: FitRunner,
-    edges: EdgeTerms,
+    trips: FitProblem,
     n_workers: int = 0,
     cluster: str = "",
     progress: bool = False,
 ) -> Iterator[FitResult]:
-    """Every fit of ``jobs``: on the Dask cluster at ``cluster`` if given
-    (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local processes (0: one
-    per core; 1: this process)."""
+    """Every fit of ``jobs`` on ``trips``, in the order they finish: on the Dask cluster at
+    ``cluster`` if given (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local
+    processes (0: one per core; 1: this process). A job's trips are copied out when it is sent,
+    a few jobs ahead of the workers, so that memory holds the trips about once."""
     total = sum(len(job.methods) for job in jobs)
+    tasks = (FitTask.of(job, trips) for job in jobs)
     with progress_bar(progress, "fit", " fits", total) as bar:
         if cluster:
             with connect(cluster) as client:
-                for i, results in map_tasks(client, runner.run, jobs, {"edges": edges}):
+                shared = {"edges": trips.edges}
+                for i, results in map_tasks(client, runner.run, tasks, shared, window=64):
                     yield from results
                     bar.update(len(jobs[i].methods))
             return
         n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
         if n_workers <= 1:
-            for job in jobs:
-                yield from runner.run(job, edges)
-                bar.update(len(job.methods))
+            for task in tasks:
+                yield from runner.run(task, trips.edges)
+                bar.update(len(task.job.methods))
             return
-        run = partial(runner.run, edges=edges)
+        run = partial(runner.run, edges=trips.edges)
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("fork")) as pool:
-            for job, results in zip(jobs, pool.map(run, jobs, chunksize=1)):
-                yield from results
-                bar.update(len(job.methods))
+            pending = {}
+            for task in itertools.islice(tasks, 2 * n_workers):
+                pending[pool.submit(run, task)] = task.job
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    job = pending.pop(future)
+                    yield from future.result()
+                    bar.update(len(job.methods))
+                    following = next(tasks, None)
+                    if following is not None:
+                        pending[pool.submit(run, following)] = following.job

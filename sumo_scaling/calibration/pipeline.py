@@ -98,7 +98,7 @@ def calibrate(
     solvers = {m: config.solver(m) for m in config.methods}
     jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers)
     runner = FitRunner(config.rsm, config.seed + 1)
-    fits, failures = _collect(jobs, runner, edges, config, progress)
+    fits, failures = _collect(jobs, runner, problem, config, progress)
     read["timings_s"]["fit"] = time.perf_counter() - clock
     factors, observed, methods = _evaluate(
         config.methods, problem, trips, rows_of, folds, fits, failures, begin_s
@@ -218,7 +218,7 @@ def _evaluate(
 def _collect(
     jobs: list[FitJob],
     runner: FitRunner,
-    edges: EdgeTerms,
+    trips: FitProblem,
     config: CalibrationConfig,
     progress: bool,
 ) -> tuple[dict[tuple[str, int, int], Fit], dict[tuple[str, int, int], str]]:
@@ -226,15 +226,14 @@ def _collect(
     a failed fit falls back to MFM on its trips and its solver's message is kept."""
     job_of = {(m, job.period, job.fold): job for job in jobs for m in job.methods}
     done = {}
-    for res in run_jobs(jobs, runner, edges, config.jobs, config.cluster, progress):
+    for res in run_jobs(jobs, runner, trips, config.jobs, config.cluster, progress):
         done[(res.method, res.period, res.fold)] = res
     fits, failures = {}, {}
     for key, job in job_of.items():
         res = done[key]
         if res.fit is None:
             failures[key] = res.error
-            trips = FitProblem(job.routes, job.duration_s, job.od_key, edges)
-            fits[key] = fit_period("mfm", trips)
+            fits[key] = fit_period("mfm", trips.subset(job.rows))
         else:
             fits[key] = res.fit
     return fits, failures

@@ -7,7 +7,8 @@ an address the caller keeps its own local default; nothing here is imported then
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+import itertools
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -61,20 +62,36 @@ def connect(address: str) -> Iterator[Any]:
 
 
 def map_tasks(
-    client: Any, fn: Callable, items: Sequence, shared: dict[str, Any]
+    client: Any,
+    fn: Callable,
+    items: Iterable,
+    shared: dict[str, Any],
+    window: int | None = None,
 ) -> Iterator[tuple[int, Any]]:
     """``fn(item, **shared)`` for every item on the cluster, as ``(index, result)`` in the order
-    they finish; ``shared`` is sent to every worker once. A task whose worker dies is rerun by
-    Dask; one that cannot be run ends in InputError."""
+    they finish; ``shared`` is sent to every worker once. With ``window``, at most that many
+    items are out at a time, taken from ``items`` as others finish. A task whose worker dies is
+    rerun by Dask; one that cannot be run ends in InputError."""
     import distributed
 
     # unhashed: a second scatter of the same data must not share the key of a released first one
     sent = {k: client.scatter(v, broadcast=True, hash=False) for k, v in shared.items()}
-    futures = client.map(fn, list(items), pure=False, **sent)
-    index = {f.key: i for i, f in enumerate(futures)}
+    source = enumerate(items)
+    index: dict[str, int] = {}
+    running = distributed.as_completed()
+
+    def submit(n: int | None) -> None:
+        for i, item in itertools.islice(source, n):
+            future = client.submit(fn, item, pure=False, **sent)
+            index[future.key] = i
+            running.add(future)
+
+    submit(window)
     try:
-        for future in distributed.as_completed(futures):
+        for future in running:
             yield index[future.key], future.result()
+            if window is not None:
+                submit(1)
     except distributed.client.FutureCancelledError as exc:
         raise InputError(f"the Dask cluster cancelled a task: {exc}") from None
     except distributed.scheduler.KilledWorker as exc:
