@@ -9,6 +9,9 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 - ``fit_periods``: SSM's and RSM's fit time on each real period of the March weekday scenario;
 - ``dense_period``: fit time per method on one dense period (70,000 trips drawn from the weekday
   08:00-08:30 trips with 150 m jitter, most with an origin-destination pair of their own);
+- ``paper``, ``month``, ``month_cluster``: synthetic weekdays (150 m jitter) end to end, all four
+  methods, 5 folds: two days at ``--pool none`` (the paper's workload), a month of weekdays pooled,
+  and the month again on a Dask cluster (``--cluster``, default ``local:2``);
 - ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
   end through the CLI, wall time and peak memory;
 - ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
@@ -273,47 +276,85 @@ def bench_fit(net, day_file) -> list[dict]:
     return rows
 
 
-def bench_day(day_file, folds: int, tmp: Path) -> dict:
-    out = tmp / f"day_out_{folds}"
+def _calibrate_cli(trips: list[str], out: Path, *options: str) -> tuple[float, float, dict]:
+    """``sumo-scaling calibrate`` on Manhattan in a child process: wall seconds, peak memory
+    (GiB, of the largest process waited for) and the summary."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    net = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
+    cmd = [sys.executable, "-m", "sumo_scaling.cli", "calibrate", "--net", str(net), "--trips"]
+    cmd += [*trips, "--boundary", str(BOUNDARY), *options, "--out", str(out), "-q"]
     t = time.perf_counter()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sumo_scaling.cli",
-            "calibrate",
-            "--net",
-            str(build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")),
-            "--trips",
-            str(day_file),
-            "--boundary",
-            str(BOUNDARY),
-            "--methods",
-            "mfm,ssm,asm",
-            "--folds",
-            str(folds),
-            "--out",
-            str(out),
-            "-q",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t
-    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr)
-    summary = json.loads((out / "summary.json").read_text())
+    peak_kib = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
+    return wall, round(peak_kib / 2**20, 2), json.loads((out / "summary.json").read_text())
+
+
+def bench_day(day_file, folds: int, tmp: Path) -> dict:
+    wall, peak, summary = _calibrate_cli(
+        [str(day_file)], tmp / f"day_out_{folds}", "--methods", "mfm,ssm,asm", "--folds", str(folds)
+    )
     return {
         "folds": folds,
         "rows": summary["n_trips_read"],
         "trips_used": summary["n_trips_used"],
         "wall_s": round(wall, 1),
-        "peak_rss_gib": round(max(peak_kib, before) / 2**20, 2),
+        "peak_rss_gib": peak,
         "timings_s": summary["timings_s"],
         "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
     }
+
+
+def _weekday_files(tmp: Path, days: int, trips_per_day: int) -> list[str]:
+    """One synthetic weekday file per day of March 2016's first ``days`` weekdays, drawn from the
+    March sample with 150 m jitter (most trips of a dense period with an OD pair of their own)."""
+    records = pd.read_csv(MARCH)
+    dates = [d for d in pd.date_range("2016-03-01", "2016-03-31") if d.day_of_week < 5][:days]
+    files = []
+    for k, date in enumerate(dates):
+        path = tmp / f"weekday_{date:%Y-%m-%d}_{trips_per_day}.csv.gz"
+        if not path.is_file():
+            day = resample_trips(records, trips_per_day, f"{date:%Y-%m-%d}", jitter_m=150.0, seed=k)
+            write_trips_csv(path, day)
+        files.append(str(path))
+    return files
+
+
+def _distinct_od_share(out: Path) -> float:
+    """Share of the busiest period's trips with an origin-destination edge pair of their own."""
+    trips = pd.read_parquet(
+        out / "trips.parquet", columns=["period", "origin_edge", "destination_edge"]
+    )
+    busiest = trips[trips.period == trips.period.value_counts().idxmax()]
+    counts = busiest.groupby(["origin_edge", "destination_edge"]).size()
+    return round(float((counts == 1).sum() / len(busiest)), 3)
+
+
+def bench_workload(tmp: Path, days: int, trips_per_day: int, pool: str, cluster: str = "") -> dict:
+    """Synthetic weekdays calibrated end to end: all four methods, 5 folds, periods by ``pool``."""
+    files = _weekday_files(tmp, days, trips_per_day)
+    out = tmp / f"workload_{days}_{pool}_{cluster.replace(':', '')}"
+    options = ["--pool", pool, "--folds", "5"] + (["--cluster", cluster] if cluster else [])
+    wall, peak, summary = _calibrate_cli(files, out, *options)
+    row = {
+        "days": days,
+        "trips_per_day": trips_per_day,
+        "pool": pool,
+        "cluster": cluster or "local processes",
+        "rows": summary["n_trips_read"],
+        "trips_used": summary["n_trips_used"],
+        "periods": summary["n_periods"],
+        "busiest_period_trips": summary["trips_per_period"]["max"],
+        "busiest_period_own_od_share": _distinct_od_share(out),
+        "wall_s": round(wall, 1),
+        "peak_rss_gib": peak,
+        "timings_s": summary["timings_s"],
+        "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
+    }
+    print("workload", row, flush=True)
+    return row
 
 
 def bench_controller(net, factor: float, repeats: int = 20) -> dict:
@@ -402,6 +443,10 @@ def main() -> None:
     ap.add_argument("--fleet-sizes", default="1500,7500")
     ap.add_argument("--fleet-modes", default="meso,micro")
     ap.add_argument("--fleet-weights", default="", help="weight file (default: free flow)")
+    ap.add_argument("--paper-trips", type=int, default=330_000, help="trips per day of 'paper'")
+    ap.add_argument("--month-days", type=int, default=22, help="weekdays of 'month'")
+    ap.add_argument("--month-trips", type=int, default=300_000, help="trips per day of 'month'")
+    ap.add_argument("--cluster", default="local:2", help="Dask cluster of 'month_cluster'")
     args = ap.parse_args()
     sections = args.sections.split(",")
     net_file = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
@@ -445,6 +490,14 @@ def main() -> None:
             result["fit_periods"] = bench_fit_periods(net)
         if "dense_period" in sections:
             result["dense_period"] = bench_dense_period(net, tmp)
+        workloads = {
+            "paper": (2, args.paper_trips, "none", ""),
+            "month": (args.month_days, args.month_trips, "weekdays", ""),
+            "month_cluster": (args.month_days, args.month_trips, "weekdays", args.cluster),
+        }
+        for name, (days, n, pool, cluster) in workloads.items():
+            if name in sections:
+                result[name] = bench_workload(tmp, days, n, pool, cluster)
         if "day" in sections:
             result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
             for r in result["day"]:
@@ -490,6 +543,14 @@ def print_table(result: dict) -> None:
             f"| weekday {d['rows']:,} rows ({d['trips_used']:,} used), {d['folds']} folds | "
             f"{d['wall_s']} s, peak {d['peak_rss_gib']} GiB |"
         )
+    for name in ("paper", "month", "month_cluster"):
+        if name in result:
+            w = result[name]
+            print(
+                f"| {name}: {w['days']} x {w['trips_per_day']:,} trips, --pool {w['pool']}, "
+                f"{w['periods']} periods, 4 methods, 5 folds, {w['cluster']} | "
+                f"{w['wall_s']} s, peak {w['peak_rss_gib']} GiB |"
+            )
     for c in result.get("controller", []):
         print(
             f"| operator batch, {c['vehicles']} vehicles x {c['requests']} requests, edge times "
