@@ -173,3 +173,63 @@ def test_a_sweep_on_dask_workers_gives_the_local_bytes(midtown_net, root, tmp_pa
     for name in ("sweep.csv", "replay.json", "free_15/kpis.json", "slow_15/requests.parquet"):
         assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "here" / name).read_bytes()
     assert (tmp_path / "dask" / "slow_15" / "tripinfo.xml").is_file()
+
+
+def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path):
+    import signal
+    import threading
+
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    port = address.rsplit(":", 1)[1]
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen(
+        [DASK, "scheduler", "--host", "127.0.0.1", "--port", port, "--no-dashboard"], **quiet
+    )
+    workers = {
+        name: subprocess.Popen(
+            [
+                DASK,
+                "worker",
+                address,
+                "--nthreads",
+                "1",
+                "--no-nanny",
+                "--name",
+                name,
+                "--no-dashboard",
+            ],
+            **quiet,
+        )
+        for name in ("w0", "w1")
+    }
+    watcher = distributed.Client(address, timeout="60s")
+    killed: list[str] = []
+
+    def kill_a_busy_worker() -> None:
+        """SIGKILL the first worker seen running a fit task."""
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not killed:
+            for addr, keys in watcher.processing().items():
+                if any(str(k).startswith("run-") for k in keys):
+                    name = watcher.scheduler_info()["workers"][addr]["name"]
+                    workers[name].send_signal(signal.SIGKILL)
+                    killed.append(name)
+                    return
+            time.sleep(0.02)
+
+    try:
+        watcher.wait_for_workers(2, timeout=60)
+        _calibrate(grid_net, trips_file, tmp_path / "local")
+        thread = threading.Thread(target=kill_a_busy_worker)
+        thread.start()
+        _calibrate(grid_net, trips_file, tmp_path / "dask", address)
+        thread.join()
+        assert killed, "no fit task was seen running"
+        for name in OUTPUTS:
+            local = (tmp_path / "local" / name).read_bytes()
+            assert (tmp_path / "dask" / name).read_bytes() == local, name
+    finally:
+        watcher.close()
+        for p in [*workers.values(), scheduler]:
+            p.terminate()
+            p.wait(timeout=30)
