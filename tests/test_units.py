@@ -139,3 +139,17 @@ def test_end_fractions():
     # two edges: 75 of the first 100 m, 10 of the last 50 m; one edge: from 20 m to 70 m
     np.testing.assert_allclose(first, [0.75, 0.8])
     np.testing.assert_allclose(last, [0.2, 0.5])
+
+
+def test_a_table_written_in_parts_reads_back_whole(tmp_path):
+    import pyarrow.parquet as pq
+
+    from sumo_scaling.core.files import write_table_parts
+
+    table = pd.DataFrame({"edge_id": [f"e{i}" for i in range(10)], "factor": np.arange(10) / 3})
+    path = write_table_parts(tmp_path / "t.parquet", (table.iloc[i : i + 4] for i in (0, 4, 8)))
+    back = pd.read_parquet(path)
+    assert back.equals(table)
+    assert pq.ParquetFile(path).num_row_groups == 3
+    again = write_table_parts(tmp_path / "u.parquet", (table.iloc[i : i + 4] for i in (0, 4, 8)))
+    assert again.read_bytes() == path.read_bytes()

@@ -4,39 +4,55 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from ..core.files import write_table, write_text_atomic
+from ..core.files import write_table_parts, write_text_atomic
 from ..core.progress import status
 from ..core.weights import weight_file_name, write_weight_file
 from .pipeline import Calibration
 
+#: Periods per row group of the factor tables, and trips per row group of the trip table.
+PERIODS_PER_PART = 48
+TRIPS_PER_PART = 500_000
+
 
 def factor_table(cal: Calibration, method: str) -> pd.DataFrame:
     """Long table of one method's factors: one row per period and edge."""
+    return pd.concat(list(factor_table_parts(cal, method)), ignore_index=True)
+
+
+def factor_table_parts(
+    cal: Calibration, method: str, periods_per_part: int = PERIODS_PER_PART
+) -> Iterator[pd.DataFrame]:
+    """:func:`factor_table` in parts of ``periods_per_part`` consecutive periods."""
     net = cal.network
-    n_p, n_e = cal.factors[method].shape
-    cells_of_edge = cal.edge_cells.tolil().rows
     cell_names = np.array(
-        [";".join(f"{cal.cells[c][0]}_{cal.cells[c][1]}" for c in r) for r in cells_of_edge],
-        dtype=object,
+        [
+            ";".join(f"{cal.cells[c][0]}_{cal.cells[c][1]}" for c in r)
+            for r in cal.edge_cells.tolil().rows
+        ],
+        dtype=str,
     )
-    x = cal.factors[method]
-    tt = x * net.free_flow_time_s[None, :]
-    return pd.DataFrame(
-        {
-            "edge_id": np.tile(net.edge_id, n_p).astype(str),
-            "period_begin_s": np.repeat(cal.begin_s, n_e),
-            "factor": x.ravel(),
-            "traveltime_s": tt.ravel(),
-            "speed_kmh": (net.length_m[None, :] / tt * 3.6).ravel(),
-            "observed": cal.observed.ravel(),
-            "cells": np.tile(cell_names, n_p).astype(str),
-        }
-    )
+    edge_id = net.edge_id.astype(str)
+    for lo in range(0, len(cal.begin_s), periods_per_part):
+        x = cal.factors[method][lo : lo + periods_per_part]
+        n_p = len(x)
+        tt = x * net.free_flow_time_s[None, :]
+        yield pd.DataFrame(
+            {
+                "edge_id": np.tile(edge_id, n_p),
+                "period_begin_s": np.repeat(cal.begin_s[lo : lo + n_p], net.n_edges),
+                "factor": x.ravel(),
+                "traveltime_s": tt.ravel(),
+                "speed_kmh": (net.length_m[None, :] / tt * 3.6).ravel(),
+                "observed": cal.observed[lo : lo + n_p].ravel(),
+                "cells": np.tile(cell_names, n_p),
+            }
+        )
 
 
 def write_outputs(
@@ -63,10 +79,13 @@ def write_outputs(
             cal.period_s,
             cal.traveltime_s(method),
         )
-        written[f"factors_{method}"] = write_table(
-            out / f"factors_{method}.parquet", factor_table(cal, method)
+        written[f"factors_{method}"] = write_table_parts(
+            out / f"factors_{method}.parquet", factor_table_parts(cal, method)
         )
-    written["trips"] = write_table(out / "trips.parquet", cal.trips)
+    trips = (
+        cal.trips.iloc[i : i + TRIPS_PER_PART] for i in range(0, len(cal.trips), TRIPS_PER_PART)
+    )
+    written["trips"] = write_table_parts(out / "trips.parquet", trips)
     if plots:
         from .plots import plot_all
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import pandas as pd
@@ -34,3 +34,24 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
 def write_table(path: str | os.PathLike, table: pd.DataFrame) -> Path:
     """Write a DataFrame as Parquet, atomically and reproducibly."""
     return write_atomic(path, lambda tmp: table.to_parquet(tmp, index=False, compression="zstd"))
+
+
+def write_table_parts(path: str | os.PathLike, parts: Iterable[pd.DataFrame]) -> Path:
+    """Write DataFrames of the same columns as one Parquet file, one row group each, holding one
+    part in memory at a time; atomic and reproducible."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    def write(tmp: Path) -> None:
+        writer = None
+        try:
+            for part in parts:
+                table = pa.Table.from_pandas(part, preserve_index=False)
+                if writer is None:
+                    writer = pq.ParquetWriter(tmp, table.schema, compression="zstd")
+                writer.write_table(table)
+        finally:
+            if writer is not None:
+                writer.close()
+
+    return write_atomic(path, write)
