@@ -10,11 +10,12 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from functools import partial
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.cluster import connect, map_tasks
+from ..core.cluster import map_tasks
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
@@ -154,22 +155,21 @@ def run_jobs(
     runner: FitRunner,
     trips: FitProblem,
     n_workers: int = 0,
-    cluster: str = "",
+    client: Any = None,
     progress: bool = False,
 ) -> Iterator[FitResult]:
-    """Every fit of ``jobs`` on ``trips``, in the order they finish: on the Dask cluster at
-    ``cluster`` if given (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local
+    """Every fit of ``jobs`` on ``trips``, in the order they finish: as tasks of a Dask
+    ``client`` if given (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local
     processes (0: one per core; 1: this process). A job's trips are copied out when it is sent,
     a few jobs ahead of the workers, so that memory holds the trips about once."""
     total = sum(len(job.methods) for job in jobs)
     tasks = (FitTask.of(job, trips) for job in jobs)
     with progress_bar(progress, "fit", " fits", total) as bar:
-        if cluster:
-            with connect(cluster) as client:
-                shared = {"edges": trips.edges}
-                for i, results in map_tasks(client, runner.run, tasks, shared, window=64):
-                    yield from results
-                    bar.update(len(jobs[i].methods))
+        if client is not None:
+            shared = {"edges": trips.edges}
+            for i, results in map_tasks(client, runner.run, tasks, shared, window=64):
+                yield from results
+                bar.update(len(jobs[i].methods))
             return
         n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
         if n_workers <= 1:

@@ -9,14 +9,17 @@ from __future__ import annotations
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
 from ..core.accuracy import error_stats
+from ..core.cluster import connect
 from ..core.errors import InputError
 from ..core.network import Network, load_network
 from ..core.placement import Placement, place_trips, place_trips_on
@@ -85,7 +88,13 @@ def calibrate(
     """
     config = config.validated()
     net = network if isinstance(network, Network) else load_network(network)
-    placed, read = _read_and_place(net, trip_files, config, boundary, columns, progress)
+    with connect(config.cluster) if config.cluster else nullcontext() as client:
+        return _calibrate(net, trip_files, config, boundary, columns, progress, client)
+
+
+def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> Calibration:
+    """:func:`calibrate` on a loaded network, with a Dask ``client`` or none."""
+    placed, read = _read_and_place(net, trip_files, config, boundary, columns, progress, client)
     trips = placed.trips
     clock = time.perf_counter()
     begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
@@ -98,7 +107,7 @@ def calibrate(
     solvers = {m: config.solver(m) for m in config.methods}
     jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers)
     runner = FitRunner(config.rsm, config.seed + 1)
-    fits, failures = _collect(jobs, runner, problem, config, progress)
+    fits, failures = _collect(jobs, runner, problem, config, progress, client)
     read["timings_s"]["fit"] = time.perf_counter() - clock
     factors, observed, methods = _evaluate(
         config.methods, problem, trips, rows_of, folds, fits, failures, begin_s
@@ -143,6 +152,7 @@ def _read_and_place(
     boundary,
     columns,
     progress: bool,
+    client: Any,
 ) -> tuple[Placement, dict]:
     """The trips of the pooled days, cleaned and placed on the network, with their period's
     begin (``period_begin_s``); and what reading them counted (rows, drops, day, timings)."""
@@ -162,7 +172,7 @@ def _read_and_place(
     placed = None
     if not trips.empty:
         args = (net, trips, dropped, config.placement, config.trip_filter, progress)
-        placed = place_trips_on(config.cluster, *args) if config.cluster else place_trips(*args)
+        placed = place_trips_on(client, *args) if client is not None else place_trips(*args)
         timings.update(placed.timings_s)
     if placed is None or placed.trips.empty:
         raise InputError(
@@ -221,12 +231,13 @@ def _collect(
     trips: FitProblem,
     config: CalibrationConfig,
     progress: bool,
+    client: Any,
 ) -> tuple[dict[tuple[str, int, int], Fit], dict[tuple[str, int, int], str]]:
     """Every fit by (method, period, fold), in the jobs' order whatever order they finish in;
     a failed fit falls back to MFM on its trips and its solver's message is kept."""
     job_of = {(m, job.period, job.fold): job for job in jobs for m in job.methods}
     done = {}
-    for res in run_jobs(jobs, runner, trips, config.jobs, config.cluster, progress):
+    for res in run_jobs(jobs, runner, trips, config.jobs, client, progress):
         done[(res.method, res.period, res.fold)] = res
     fits, failures = {}, {}
     for key, job in job_of.items():

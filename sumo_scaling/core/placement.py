@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -124,7 +125,7 @@ CHUNK_TRIPS = 50_000
 
 
 def place_trips_on(
-    cluster: str,
+    client: Any,
     net: Network,
     trips: pd.DataFrame,
     dropped: Counter,
@@ -134,17 +135,16 @@ def place_trips_on(
     chunk_trips: int | None = None,
 ) -> Placement:
     """:func:`place_trips` in chunks of ``chunk_trips`` trips (default :data:`CHUNK_TRIPS`), as
-    tasks on the Dask cluster at ``cluster`` (the network sent to each worker once); the same
-    result as in one piece."""
-    from .cluster import connect, map_tasks
+    tasks of a ``distributed.Client`` (the network sent to each worker once); the same result as
+    in one piece."""
+    from .cluster import map_tasks
 
     chunk_trips = chunk_trips or CHUNK_TRIPS
     chunks = [trips.iloc[i : i + chunk_trips] for i in range(0, len(trips), chunk_trips)]
     shared = {"net": net, "options": options, "trip_filter": trip_filter}
     parts: dict[int, tuple[Placement, Counter]] = {}
-    status(progress, f"match and route: {len(trips)} trips in {len(chunks)} tasks on {cluster}")
-    with connect(cluster) as client:
-        parts.update(map_tasks(client, _place_chunk, chunks, shared))
+    status(progress, f"match and route: {len(trips)} trips in {len(chunks)} Dask tasks")
+    parts.update(map_tasks(client, _place_chunk, chunks, shared))
     for i in range(len(chunks)):
         for reason, n in parts[i][1].items():
             dropped[reason] = dropped.get(reason, 0) + n
