@@ -127,6 +127,29 @@ def test_an_unreachable_scheduler_is_one_line_in_time(grid_net, trips_file, tmp_
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert lines[0].startswith("sumo-scaling: error: cannot reach the Dask scheduler at " + address)
     assert not (tmp_path / "o").exists()
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sumo_scaling.cli",
+            "calibrate",
+            "--net",
+            str(grid_net),
+            "--trips",
+            str(trips_file),
+            "--cluster",
+            "my-laptop",
+            "--out",
+            str(tmp_path / "o"),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and lines == [
+        "sumo-scaling: error: cluster address 'my-laptop': use tcp://HOST:PORT or local:N"
+    ], proc.stderr
 
 
 def test_local_workers_and_the_scenario_key(grid_net, trips_file, tmp_path):

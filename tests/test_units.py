@@ -153,3 +153,16 @@ def test_a_table_written_in_parts_reads_back_whole(tmp_path):
     assert pq.ParquetFile(path).num_row_groups == 3
     again = write_table_parts(tmp_path / "u.parquet", (table.iloc[i : i + 4] for i in (0, 4, 8)))
     assert again.read_bytes() == path.read_bytes()
+
+
+def test_unreadable_weight_files_are_one_clear_error(tmp_path):
+    from sumo_scaling.core.weights import read_weight_file
+
+    fake = tmp_path / "weights_ssm.xml.gz"
+    fake.write_text('<meandata><interval begin="0" end="1800"/></meandata>')  # not gzip
+    with pytest.raises(InputError, match=r"weights_ssm\.xml\.gz is not a readable edgeData"):
+        read_weight_file(fake)
+    empty = tmp_path / "empty.xml"
+    empty.write_text("<meandata></meandata>")
+    with pytest.raises(InputError, match=r"empty\.xml holds no <interval>"):
+        read_weight_file(empty)

@@ -94,11 +94,8 @@ def build_network(
     config_file = require_file(config_file, "netconvert configuration")
     if speeds_file is None and (osm_file.parent / "speeds.typ.xml").is_file():
         speeds_file = osm_file.parent / "speeds.typ.xml"
-    type_files = (
-        []
-        if speeds_file is None
-        else [_default_typemap(), require_file(speeds_file, "speeds file")]
-    )
+    if speeds_file is not None:
+        speeds_file = require_file(speeds_file, "speeds file")
     if net_file is None:
         stem = osm_file.name.removesuffix(".gz").removesuffix(".osm")
         net_file = osm_file.parent / f"{stem}.net.xml.gz"
@@ -106,7 +103,9 @@ def build_network(
     key_file = net_file.with_name(net_file.name + ".key")
     digest = hashlib.sha256()
     parts = [osm_file.read_bytes(), config_file.read_bytes(), _sumo_version().encode()]
-    for part in parts + [f.read_bytes() for f in type_files[1:]]:
+    if speeds_file is not None:  # SUMO's own typemap goes with its version
+        parts.append(speeds_file.read_bytes())
+    for part in parts:
         digest.update(hashlib.sha256(part).digest())
     key = digest.hexdigest()
     if not force and net_file.is_file() and key_file.is_file() and key_file.read_text() == key:
@@ -124,8 +123,8 @@ def build_network(
         str(tmp),
         "--no-warnings",
     ]
-    if type_files:
-        cmd += ["--type-files", ",".join(map(str, type_files))]
+    if speeds_file is not None:
+        cmd += ["--type-files", f"{_default_typemap()},{speeds_file}"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         tmp.unlink(missing_ok=True)

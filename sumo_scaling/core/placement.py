@@ -142,12 +142,10 @@ def place_trips_on(
     chunk_trips = chunk_trips or CHUNK_TRIPS
     chunks = [trips.iloc[i : i + chunk_trips] for i in range(0, len(trips), chunk_trips)]
     shared = {"net": net, "options": options, "trip_filter": trip_filter}
-    parts: dict[int, tuple[Placement, Counter]] = {}
     status(progress, f"match and route: {len(trips)} trips in {len(chunks)} Dask tasks")
-    parts.update(map_tasks(client, _place_chunk, chunks, shared))
+    parts = dict(map_tasks(client, _place_chunk, chunks, shared))
     for i in range(len(chunks)):
-        for reason, n in parts[i][1].items():
-            dropped[reason] = dropped.get(reason, 0) + n
+        dropped.update(parts[i][1])
     return Placement.joined([parts[i][0] for i in range(len(chunks))])
 
 

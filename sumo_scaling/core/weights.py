@@ -80,20 +80,16 @@ def weight_file_name(method: str) -> str:
 def read_weight_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict[str, float]]]:
     """Intervals of an edgeData file: begins, ends and per interval edge id -> traveltime."""
     path = require_file(path, "weight file")
-    begins, ends, times = [], [], []
     opener = gzip.open if path.name.endswith(".gz") else open
     try:
         with opener(path, "rb") as fh:
-            events = list(_intervals(fh))
+            intervals = list(_intervals(fh))
     except (ET.ParseError, TypeError, ValueError, OSError, EOFError) as exc:
         raise InputError(f"{path} is not a readable edgeData weight file: {exc}") from None
-    for begin, end, interval in events:
-        begins.append(begin)
-        ends.append(end)
-        times.append(interval)
-    if not begins:
+    if not intervals:
         raise InputError(f"{path} holds no <interval>")
-    return np.array(begins), np.array(ends), times
+    begins, ends, times = zip(*intervals)
+    return np.array(begins), np.array(ends), list(times)
 
 
 def _intervals(fh):

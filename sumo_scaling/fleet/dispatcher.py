@@ -4,7 +4,6 @@ to a busy taxi waits for it, and a request not picked up by its deadline is canc
 from __future__ import annotations
 
 import heapq
-from collections import Counter
 
 import numpy as np
 import scipy.sparse as sp
@@ -30,7 +29,6 @@ class Dispatcher:
         self.route = route_matrix
         self.cfg = config
         self.deadlines: list[tuple[float, str]] = []
-        self.counts: Counter = Counter()
 
     def refresh(self, now: float) -> dict[str, int]:
         """Sync open reservations and idle taxis with SUMO; returns state per open person."""
@@ -84,7 +82,6 @@ class Dispatcher:
                 np.maximum(fleet.free_s[avail] - now, 0.0),
                 open_n[avail] > 0,
             )
-            self.counts["candidate_pairs"] += result.n_candidates
             od_s = self.route[rows[result.request]] @ self.ctl.traveltime_s
             for k, (ri, vi) in enumerate(zip(result.request, result.vehicle)):
                 i, v = int(rows[ri]), int(avail[vi])

@@ -30,7 +30,14 @@ from .kpis import SimulationResult, kpi_dict, request_table, vehicle_table, writ
 from .ledger import FleetState, RequestLedger
 from .operator import FleetController, OperatorParams
 from .rebalancer import Rebalancer
-from .sumo import ErrorLog, SumoTaxis, apply_traveltimes, start_sumo, write_landmarks
+from .sumo import (
+    ErrorLog,
+    SumoTaxis,
+    apply_traveltimes,
+    start_sumo,
+    taxi_ids,
+    write_landmarks,
+)
 
 
 @dataclass(frozen=True)
@@ -223,7 +230,7 @@ def _results(
             "complete": False,
             "failure": outcome["failure"] or f"tripinfo unreadable: {exc}",
         }
-    fleet_ids = [f"taxi{i}" for i in range(config.fleet)]
+    fleet_ids = taxi_ids(config.fleet)
     reposition_m = rebalancer.reposition_m if rebalancer is not None else np.zeros(config.fleet)
     requests = request_table(ledger, rides, network)
     vehicles = vehicle_table(taxis, rides, fleet_ids, reposition_m)

@@ -140,6 +140,11 @@ def apply_traveltimes(
             libsumo.vehicle.setParameter(router_vehicle, f"device.rerouting.edge:{e}", str(tt))
 
 
+def taxi_ids(fleet: int) -> list[str]:
+    """The SUMO ids of a fleet's taxis."""
+    return [f"taxi{i}" for i in range(fleet)]
+
+
 class ErrorLog:
     """libsumo errors of a run: a count and the first ``keep`` messages."""
 
@@ -179,7 +184,7 @@ class SumoTaxis:
         wait = ctl.wait_next[edge] if meso else edge
         if meso:
             pos[:] = 0.0
-        ids = [f"taxi{i}" for i in range(fleet)]
+        ids = taxi_ids(fleet)
         for vid, e, p, we in zip(ids, edge, pos, wait):
             eid, wid = self.net.edge_id[e], self.net.edge_id[we]
             libsumo.route.add(f"route:{vid}", [eid] if we == e else [eid, wid])

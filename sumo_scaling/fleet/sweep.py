@@ -88,13 +88,13 @@ def _correct(tt: TravelTimes, base: SimulationConfig, inputs: SweepInputs) -> tu
 
 
 def _simulate_files(run: SweepRun, inputs: SweepInputs) -> tuple[dict, dict[str, bytes]]:
-    """A run's KPIs and the bytes of every file it writes (for a worker without the caller's
-    disk)."""
+    """A run's KPIs and the name and bytes of every file it writes (for a worker without the
+    caller's disk)."""
     with tempfile.TemporaryDirectory(prefix="sumo-scaling-run-") as work:
         net = inputs.local_network(Path(work))
         out = Path(work) / "out"
         res = simulate(net, inputs.requests, inputs.route_matrix, run.config, run.traveltimes, out)
-        return res.kpis, {name: path.read_bytes() for name, path in res.written.items()}
+        return res.kpis, {path.name: path.read_bytes() for path in res.written.values()}
 
 
 def run_sweep(
@@ -152,9 +152,10 @@ def run_sweep(
             for run, (k, files) in zip(
                 runs, _each(client, _simulate_files, runs, {"inputs": inputs})
             ):
-                for name, path in _run_files(out / run.name).items():
-                    if name in files:
-                        write_atomic(path, lambda tmp, data=files[name]: tmp.write_bytes(data))
+                for name, data in files.items():
+                    write_atomic(
+                        out / run.name / name, lambda tmp, data=data: tmp.write_bytes(data)
+                    )
                 kpis.append(k)
     table = pd.DataFrame([_row(run, k) for run, k in zip(runs, kpis)])
     write_text_atomic(out / "sweep.csv", table.to_csv(index=False))
@@ -171,12 +172,6 @@ def _each(client, fn, items: list, shared: dict) -> list:
         return [fn(item, **shared) for item in items]
     done = dict(map_tasks(client, fn, items, shared))
     return [done[i] for i in range(len(items))]
-
-
-def _run_files(run_dir: Path) -> dict[str, Path]:
-    """Where a run's files go, by the keys of ``SimulationResult.written``."""
-    names = ("kpis.json", "requests.parquet", "vehicles.parquet", "timing.json", "tripinfo.xml")
-    return {name.split(".")[0]: run_dir / name for name in names}
 
 
 def _row(run: SweepRun, k: dict) -> dict:
