@@ -1,4 +1,5 @@
-"""Command line: ``sumo-scaling net | calibrate | simulate | run``, thin over the library."""
+"""Command line: ``sumo-scaling net | calibrate | simulate | run | export``, thin over the
+library."""
 
 from __future__ import annotations
 
@@ -147,6 +148,40 @@ def _cmd_run(args: argparse.Namespace) -> None:
         cols = ["network", "fleet", "served_share", "profit_usd", "wait_median_s"]
         print(table[cols].to_string(index=False))
         print(f"fleet sweep written to {written['sweep'].parent}")
+
+
+def _cmd_export_fleetpy(args: argparse.Namespace) -> None:
+    from .fleet.fleetpy import export_fleetpy, install_into
+
+    fleets = tuple(_positive_ints(args.fleets, "--fleets"))
+    if args.install and not args.trips:
+        raise InputError("--install needs --trips (FleetPy runs a scenario with demand)")
+    out = export_fleetpy(
+        args.calibration,
+        args.method,
+        args.out,
+        trips=args.trips,
+        net_file=args.net,
+        fleets=fleets,
+        operator=_SIM.operator,
+        drain_s=_SIM.drain_s,
+        network_type=args.network_type,
+    )
+    print(f"FleetPy network written to {out}")
+    if args.install:
+        files = install_into(out, args.install)
+        print(f"installed into {args.install}; run it with FleetPy's run_scenarios on")
+        print(f"  {files['constant_config']}\n  {files['scenarios']}")
+
+
+def _positive_ints(text: str, option: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        raise InputError(f"{option} expects positive whole numbers N,N,..., got {text!r}")
+    return values
 
 
 def _speed_correction(text: str) -> float | None:
@@ -365,6 +400,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_run)
+
+    export = sub.add_parser(
+        "export", help="a calibration in another simulator's format", formatter_class=_Help
+    )
+    to = export.add_subparsers(dest="target", required=True)
+    p = to.add_parser(
+        "fleetpy",
+        help="FleetPy network folder (one travel-time folder per period), optionally with demand",
+        formatter_class=_Help,
+        epilog="example:\n  sumo-scaling export fleetpy --calibration cal --method rsm"
+        " --out fleetpy/manhattan_rsm --trips",
+    )
+    p.add_argument("--calibration", required=True, help="output directory of a calibration")
+    p.add_argument("--method", required=True, choices=METHODS, help="whose weight file")
+    p.add_argument("--out", required=True, help="FleetPy network folder to write")
+    p.add_argument(
+        "--trips",
+        action="store_true",
+        help="also the calibration's trips as FleetPy requests, a taxi type and a scenario",
+    )
+    p.add_argument("--fleets", default=str(_SIM.fleet), help="fleet sizes of the scenario, N,N,...")
+    p.add_argument("--net", help="network file (default: the calibration's, from summary.json)")
+    p.add_argument(
+        "--network-type",
+        default="NetworkBasic",
+        choices=("NetworkBasic", "NetworkBasicWithStore", "NetworkBasicCpp"),
+        help="FleetPy's routing class in the scenario (Cpp: its compiled router, much faster)",
+    )
+    p.add_argument(
+        "--install", metavar="FLEETPY_DIR", help="with --trips: also copy it into a FleetPy tree"
+    )
+    p.set_defaults(func=_cmd_export_fleetpy)
     return parser
 
 

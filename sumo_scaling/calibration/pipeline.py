@@ -127,6 +127,7 @@ def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> 
         "simulated_day": str(read["day"]) if config.pool == "none" else f"pooled ({config.pool})",
         "free_flow": error_stats(trips.free_flow_s.to_numpy(), problem.duration_s),
         "methods": methods,
+        "network": str(Path(net.path).resolve()),
         "config": config.as_dict(),
         "timings_s": read["timings_s"],
     }

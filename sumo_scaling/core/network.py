@@ -208,6 +208,15 @@ class Network:
         return sp.csr_matrix((weight, ends), shape=(self.n_edges, self.n_edges))
 
     @cached_property
+    def main_component(self) -> np.ndarray:
+        """Edges of the edge graph's largest strongly connected part: each reaches every other."""
+        from scipy.sparse.csgraph import connected_components
+
+        graph = self.edge_graph(np.ones(len(self.arc_from)))
+        _, label = connected_components(graph, directed=True, connection="strong")
+        return label == np.bincount(label).argmax()
+
+    @cached_property
     def transformer(self) -> pyproj.Transformer:
         return pyproj.Transformer.from_proj(
             pyproj.Proj("EPSG:4326"), pyproj.Proj(self.proj_parameter), always_xy=True

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import dijkstra
 
 from ..core.geojson import inside_rings
 from ..core.network import Network
@@ -24,6 +24,10 @@ MIN_WAIT_EDGE_M = 20.0
 #: A busy taxi is not sent to a pickup this close to its last drop-off: SUMO takes the pickup stop
 #: first, where the new customer cannot board the still full taxi.
 MIN_STOP_GAP_M = 10.0
+
+
+#: Vehicles considered per request: the nearest ones by estimated pickup time.
+MAX_CANDIDATES = 30
 
 
 @dataclass(frozen=True)
@@ -87,7 +91,7 @@ class FleetController:
         network: Network,
         params: OperatorParams = OperatorParams(),
         cell_m: float = 1000.0,
-        max_candidates: int = 30,
+        max_candidates: int = MAX_CANDIDATES,
         zones: Sequence[Sequence[np.ndarray]] | None = None,
     ):
         self.network = network
@@ -99,10 +103,7 @@ class FleetController:
         order = np.lexsort((self._arc_to, self._arc_from))
         self._arc_key = (self._arc_from * n + self._arc_to)[order]
         self._arc_via = network.arc_via_length_m[order]
-        graph = network.edge_graph(np.ones(len(self._arc_from)))
-        _, label = connected_components(graph, directed=True, connection="strong")
-        self.served_edge = label == np.bincount(label).argmax()
-        self.served_edge &= network.length_m > 1.0
+        self.served_edge = network.main_component & (network.length_m > 1.0)
         self.wait_edge = self.served_edge & (network.length_m >= MIN_WAIT_EDGE_M)
         self.wait_next = self._wait_successors()
         self.set_traveltimes(network.free_flow_time_s)
