@@ -83,6 +83,11 @@ def test_fleetpy_loads_the_export_with_the_weight_files_times(calibration, tmp_p
     requests = pd.read_csv(out / "demand" / "requests.csv")
     assert len(requests) > 300 and requests.rq_time.is_monotonic_increasing
     assert requests[["start", "end"]].max().max() < graph.n_nodes
+    constant = pd.read_csv(out / "scenarios" / "constant_config.csv", index_col=0).iloc[:, 0]
+    start, step = int(constant["start_time"]), int(constant["time_step"])
+    # FleetPy drops its first step's requests and switches times when its clock meets a folder
+    assert start <= requests.rq_time.min() - step
+    assert all((t - start) % step == 0 for t in times.begin_s) and start <= times.begin_s[0]
     scenarios = pd.read_csv(out / "scenarios" / "scenarios.csv")
     assert list(scenarios.op_fleet_composition) == ["sumo_scaling_taxi:5", "sumo_scaling_taxi:9"]
 
@@ -114,3 +119,26 @@ def test_export_is_atomic_and_refuses_a_foreign_folder(calibration, tmp_path):
         assert message in proc.stderr and "Traceback" not in proc.stderr
     assert (foreign / "notes.txt").read_text() == "mine" and len(list(foreign.iterdir())) == 1
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folder left
+
+
+def test_exported_graph_gives_the_project_fastest_paths(calibration, tmp_path):
+    """Without FleetPy: Dijkstra over the exported nodes and edges equals the project's router."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    out = export_fleetpy(calibration, "mfm", tmp_path / "midtown_mfm")
+    net = load_network(json.loads((calibration / "summary.json").read_text())["network"])
+    graph = ExpandedGraph.of(net)
+    times = TravelTimes.from_weight_file(calibration / "weights_mfm.xml.gz", net)
+    edges = pd.read_csv(out / "base" / "edges.csv")
+    nodes = pd.read_csv(out / "base" / "nodes.csv")
+    assert len(nodes) == graph.n_nodes and set(edges.source_edge_id.dropna()) <= set(net.edge_id)
+    period = pd.read_csv(out / str(int(times.begin_s[0])) / "edges_td_att.csv")
+    tt = edges.set_index(["from_node", "to_node"]).travel_time
+    tt.loc[list(zip(period.from_node, period.to_node))] = period.edge_tt.to_numpy()
+    w = np.maximum(tt.to_numpy(), 1e-9)  # junctions without lanes: a weight of 0 is no edge
+    g = sp.csr_matrix((w, (edges.from_node, edges.to_node)), shape=(graph.n_nodes,) * 2)
+    o = graph.edge[:: max(1, len(graph.edge) // 40)]
+    theirs = dijkstra(g, indices=graph.start_node(o))[:, graph.end_node(graph.edge)]
+    ours = fastest_time_s(net, times.traveltime_s[0], o)[:, graph.edge]
+    np.testing.assert_allclose(theirs, ours, rtol=1e-6)

@@ -260,6 +260,22 @@ def vehicle_type_table(op: OperatorParams) -> pd.DataFrame:
     return pd.DataFrame({"key": list(rows), "value": list(rows.values())})
 
 
+def scenario_begin(times: TravelTimes, first_s: int, step_s: int) -> int:
+    """FleetPy's start time: a step before the first request (FleetPy drops the requests of its
+    first step), at a travel-time folder's time or, before any, on a step.
+
+    FleetPy switches travel times only when its clock, stepping from the start, meets a
+    folder's time, so folder times must be multiples of the step.
+    """
+    folders = [t for t, _ in period_folders(times)]
+    if any(t % step_s for t in folders):
+        raise InputError(
+            f"{times.name}: FleetPy's step of {step_s} s must divide every period begin and end"
+        )
+    latest = first_s - step_s
+    return max((t for t in folders if t <= latest), default=latest // step_s * step_s)
+
+
 def scenario_tables(
     name: str,
     begin_s: int,
@@ -390,8 +406,8 @@ def write_fleetpy(
 
     The scenario adds ``demand/requests.csv``, ``vehicles/`` (a one-seat taxi type),
     ``fleetctrl/`` (the taxis' initial spread) and ``scenarios/`` (constant config and one
-    scenario per fleet size, from the begin of the first request's period to ``drain_s`` after
-    the last request, routed by FleetPy's ``network_type``: ``NetworkBasicCpp`` once FleetPy's
+    scenario per fleet size, from :func:`scenario_begin` to ``drain_s`` after the last request,
+    routed by FleetPy's ``network_type``: ``NetworkBasicCpp`` once FleetPy's
     C++ router is compiled, which Manhattan-sized networks need). In a FleetPy
     tree they go under ``data/demand/NAME/matched/NAME/``, ``data/vehicles/``,
     ``data/fleetctrl/initial_vehicle_distribution/NAME/`` and ``studies/NAME/scenarios/``, with
@@ -404,9 +420,7 @@ def write_fleetpy(
     table = request_table(network, graph, requests)
     if table.empty:
         raise InputError("no requests fall on the simulated day")
-    first = int(table.rq_time.min())
-    # FleetPy switches travel times when its clock meets a folder's time: start at one
-    begin = max((t for t, _ in period_folders(times) if t <= first), default=first)
+    begin = scenario_begin(times, int(table.rq_time.min()), int(operator.batch_s))
     end = int(table.rq_time.max() + drain_s)
     constant, scenarios = scenario_tables(
         out.name, begin, end, list(fleets), operator, network_type
