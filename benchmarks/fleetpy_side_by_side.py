@@ -225,6 +225,7 @@ def main() -> None:
     ap.add_argument("--venv", default=str(ROOT / "benchmarks" / ".fleetpy-venv"))
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "fleetpy_results.json"))
     args = ap.parse_args()
+    commit = _commit()  # of the code that runs, read before it does
     fleetpy_src = Path(args.fleetpy)
     if not (fleetpy_src / "src" / "FleetSimulationBase.py").is_file():
         raise SystemExit(f"FleetPy not found at {fleetpy_src} (--fleetpy)")
@@ -240,7 +241,7 @@ def main() -> None:
         for name in args.cases.split(","):
             rows += run_case(name, cases[name], net, args, work, fleetpy, network_type)
     result = {
-        "commit": _commit(),
+        "commit": commit,
         "date": time.strftime("%Y-%m-%d"),
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
         "rows": rows,

@@ -8,7 +8,8 @@ Two halves on a small shared core:
 - :mod:`sumo_scaling.calibration`: periods -> fits (MFM, SSM, ASM, RSM, fill) -> evaluation ->
   outputs and plots; :func:`calibrate` runs the pipeline.
 - :mod:`sumo_scaling.fleet`: requests -> the operator (dispatching, rebalancing) -> the libsumo
-  simulation and its KPIs, checked by the replay and swept over fleet sizes and networks.
+  simulation and its KPIs, checked by the replay and swept over fleet sizes and networks; the
+  same times and requests as FleetPy input.
 
 :mod:`sumo_scaling.scenario` reads scenario files and :mod:`sumo_scaling.cli` is the command line.
 """
@@ -22,6 +23,7 @@ from .core.network import Network, build_network, load_network
 from .core.placement import PlacementOptions
 from .core.trips import TLC_2016_COLUMNS, TripFilter, read_trips
 from .core.weights import TravelTimes
+from .fleet.fleetpy import export_fleetpy, write_fleetpy
 from .fleet.operator import OperatorParams
 from .fleet.requests import build_requests
 from .fleet.simulation import SimulationConfig, simulate
@@ -44,11 +46,13 @@ __all__ = [
     "build_network",
     "build_requests",
     "calibrate",
+    "export_fleetpy",
     "factor_table",
     "load_network",
     "load_scenario",
     "read_trips",
     "run_scenario",
     "simulate",
+    "write_fleetpy",
     "write_outputs",
 ]

@@ -154,3 +154,40 @@ def test_normal_equations_reach_the_residual_forms_optimum(midtown_net, root, mo
     (ssm_exact, rsm_exact), (ssm_normal, rsm_normal) = solve(np.inf), solve(0.0)
     np.testing.assert_allclose(ssm_normal, ssm_exact, rtol=1e-6)
     np.testing.assert_allclose(rsm_normal, rsm_exact, rtol=1e-3)
+
+
+@pytest.mark.parametrize("guess_iterations", [3, 300])
+def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch, guess_iterations):
+    """On the real June burst: SSM's and RSM's QPs on the normal equations solved by screening,
+    from a poor and from a good guess of the active bounds, reach the whole QP's objective."""
+    from sumo_scaling.calibration import rsm, solvers
+
+    net = load_network(midtown_net)
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    cal = calibrate(net, trips, CalibrationConfig(methods=("mfm",), folds=0, jobs=1))
+    edges = EdgeTerms.of(net, 1.609, 1000.0)
+    a, t = average_by_key(cal.route_matrix, cal.trips.duration_s.to_numpy(), cal.trips.origin_edge)
+    monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)
+    monkeypatch.setattr(solvers, "SCREEN_GUESS_ITERATIONS", guess_iterations)
+    problem = rsm.RsmProblem(a, t, edges, kappa=0.1)
+    penalty, data, q_rsm = problem._build()
+    p_ssm, q_ssm = solvers.normal_equations(problem.m, problem.t)
+    lo, hi = problem.lo, problem.hi
+    for p, q, n_free in (
+        (p_ssm, q_ssm, 0),
+        ((2.0 * 100.0 * penalty + data).tocsc(), q_rsm, problem._n_cells + 1),
+    ):
+        full = p + sp.triu(p, k=1).T
+        exact = solvers.bounds_qp(lo, hi, "test", n_free).solve(p, q)
+        screened = solvers.screened_box_qp(p, q, lo, hi, "test", n_free)
+        assert np.all(screened[: len(lo)] >= lo) and np.all(screened[: len(lo)] <= hi)
+        # the QP's objective plus ||t||², the constant it leaves out
+        value = [0.5 * z @ (full @ z) + q @ z + t @ t for z in (exact, screened)]
+        assert value[1] <= value[0] + 1e-6 * value[0]
+    # RsmProblem screens on the normal equations from SCREEN_FROM edges on
+    calls = []
+    real = solvers.screened_box_qp
+    monkeypatch.setattr(rsm, "screened_box_qp", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(rsm, "SCREEN_FROM", 0)
+    rsm.RsmProblem(a, t, edges, kappa=0.1).solve(100.0)
+    assert calls

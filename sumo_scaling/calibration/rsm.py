@@ -12,11 +12,13 @@ from .evaluation import assign_folds
 from .methods import Fit, fill, observed_fit, used_columns
 from .problem import EdgeTerms, FitProblem, average_by_key
 from .solvers import (
+    SCREEN_FROM,
     ClarabelQp,
     bounds_qp,
     clarabel_bounded_lsq,
     normal_equations,
     residual_qp,
+    screened_box_qp,
     use_normal_equations,
 )
 
@@ -54,7 +56,8 @@ class RsmProblem:
     pace for the network. QP variables: x, h, η and, unless observations outnumber edges (then
     the trips enter through the normal equations), the trip residuals r; the penalties go into the
     quadratic form directly. λ = 0 is SSM's QP; solves at λ > 0 with the same tolerance share one
-    Clarabel setup.
+    Clarabel setup; on the normal equations with many edges each solve is screened, starting
+    from the previous one's factors.
     """
 
     def __init__(self, a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms, kappa: float):
@@ -66,6 +69,7 @@ class RsmProblem:
         self._quadratic: tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None] | None = None
         self._n_cells = 0
         self._qps: dict[float | None, ClarabelQp] = {}
+        self._last: np.ndarray | None = None  # the latest solve's factors: a screening's start
 
     def solve(self, strength: float, tol: float | None = None) -> np.ndarray:
         """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`."""
@@ -73,15 +77,20 @@ class RsmProblem:
             x = clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
         else:
             penalty, data, q = self._quadratic or self._build()
-            if tol not in self._qps:
-                h_eta = self._n_cells + 1  # the cells' paces h and η
-                self._qps[tol] = (
-                    bounds_qp(self.lo, self.hi, "rsm", h_eta, tol)
-                    if self.normal
-                    else residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
-                )
-            x = self._qps[tol].solve((2.0 * strength * penalty + data).tocsc(), q)
-        return np.clip(x[: len(self.used)], self.lo, self.hi)
+            p = (2.0 * strength * penalty + data).tocsc()
+            h_eta = self._n_cells + 1  # the cells' paces h and η
+            if self.normal and len(self.used) >= SCREEN_FROM:
+                x = screened_box_qp(p, q, self.lo, self.hi, "rsm", h_eta, tol, self._last)
+            else:
+                if tol not in self._qps:
+                    self._qps[tol] = (
+                        bounds_qp(self.lo, self.hi, "rsm", h_eta, tol)
+                        if self.normal
+                        else residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
+                    )
+                x = self._qps[tol].solve(p, q)
+        self._last = x = np.clip(x[: len(self.used)], self.lo, self.hi)
+        return x
 
     def fit(self, strength: float, tol: float | None = None) -> Fit:
         """All edges' factors at λ = ``strength``, unobserved ones filled."""

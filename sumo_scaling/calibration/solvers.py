@@ -23,6 +23,16 @@ HIGHS_IPM_ABOVE = 2000
 NORMAL_EQUATIONS_ABOVE = 1.0
 
 
+#: From this many bounded variables on, a QP on the normal equations is solved by screening
+#: (:func:`screened_box_qp`) rather than whole: its factorisations grow as the cube of the
+#: variables, and most edges of a dense period end at a bound (benchmark).
+SCREEN_FROM = 2000
+#: L-BFGS-B iterations that guess which bounds are active.
+SCREEN_GUESS_ITERATIONS = 300
+#: Rounds of reduced solves before a screened QP is solved whole.
+SCREEN_ROUNDS = 8
+
+
 def use_normal_equations(m: sp.spmatrix) -> bool:
     return m.shape[0] > NORMAL_EQUATIONS_ABOVE * m.shape[1]
 
@@ -137,10 +147,13 @@ def clarabel_bounded_lsq(
     m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float | None = None
 ):
     """min ||m x - t||² over lo <= x <= hi by Clarabel: on the normal equations when
-    observations outnumber edges, else as a QP in (x, r) with r = m x - t."""
+    observations outnumber edges (screened from :data:`SCREEN_FROM` edges on), else as a QP in
+    (x, r) with r = m x - t."""
     n, k = m.shape
     if use_normal_equations(m):
         p, q = normal_equations(m, t)
+        if k >= SCREEN_FROM:
+            return screened_box_qp(p, q, lo, hi, "ssm", tol=tol)
         return bounds_qp(lo, hi, "ssm", tol=tol).solve(p, q)
     p = sp.block_diag([sp.csc_matrix((k, k)), 2.0 * sp.identity(n)], format="csc")
     return residual_qp(m, t, lo, hi, "ssm", tol=tol).solve(p)[:k]
@@ -192,3 +205,78 @@ class ClarabelQp:
                 return fresh.solve(p, self._q)
             raise FitError(f"Clarabel ({self.what}): {sol.status}")
         return np.asarray(sol.x)
+
+
+def screened_box_qp(
+    p_upper: sp.csc_matrix,
+    q: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    what: str,
+    n_free: int = 0,
+    tol: float | None = None,
+    x0: np.ndarray | None = None,
+) -> np.ndarray:
+    """min ½ zᵀpz + qᵀz over z = (x, ``n_free`` unbounded variables), lo <= x <= hi, with ``p``
+    given by its upper triangle, by screening.
+
+    A few L-BFGS-B iterations (from ``x0``, else the lower bounds) guess which bounds hold at the
+    optimum; Clarabel solves the QP over the other variables with those fixed; a fixed variable
+    whose gradient pulls it inside the box (the optimality conditions fail) is freed, and the
+    reduced QP solved again, until none does: the result is the whole QP's optimum, at a
+    fraction of the cost when most variables end at a bound. After :data:`SCREEN_ROUNDS` rounds
+    the QP is solved whole.
+    """
+    from scipy.optimize import minimize
+
+    k = len(lo)
+    p = (p_upper + sp.triu(p_upper, k=1, format="csc").T).tocsr()
+    low = np.concatenate([lo, np.full(n_free, -np.inf)])
+    high = np.concatenate([hi, np.full(n_free, np.inf)])
+    start = np.concatenate([lo if x0 is None else np.clip(x0[:k], lo, hi), np.zeros(n_free)])
+
+    def value_grad(z):
+        pz = p @ z
+        return 0.5 * z @ pz + q @ z, pz + q
+
+    guess = minimize(
+        value_grad,
+        start,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=np.column_stack([low, high]),
+        options={"maxiter": SCREEN_GUESS_ITERATIONS, "ftol": 0.0, "gtol": 0.0},
+    ).x
+    grad = p @ guess + q
+    at_lo = np.zeros(k + n_free, bool)
+    at_hi = np.zeros(k + n_free, bool)
+    at_lo[:k] = (guess[:k] <= lo) & (grad[:k] > 0)
+    at_hi[:k] = (guess[:k] >= hi) & (grad[:k] < 0)
+    slack = 1e-7 * max(float(np.abs(q).max()), 1.0)
+    for _ in range(SCREEN_ROUNDS):
+        fixed = at_lo | at_hi
+        z = np.where(at_lo, low, np.where(at_hi, high, 0.0))
+        free = np.flatnonzero(~fixed)
+        box = free[free < k]
+        if len(free):
+            z[free] = _reduced_qp(p, p_upper, q, z, free, fixed, lo[box], hi[box], what, tol)
+        z[box] = np.clip(z[box], lo[box], hi[box])
+        grad = p @ z + q
+        pulled_in = (at_lo & (grad < -slack)) | (at_hi & (grad > slack))
+        if not pulled_in.any():
+            return z
+        # free variables the solve took to a bound that holds them there stay fixed next round
+        near = np.zeros(k + n_free, bool)
+        near[:k] = z[:k] <= lo + 1e-6 * np.maximum(1.0, lo)
+        at_lo = (at_lo & ~pulled_in) | (~fixed & near & (grad > slack))
+        near[:k] = z[:k] >= hi - 1e-6 * np.maximum(1.0, hi)
+        at_hi = (at_hi & ~pulled_in) | (~fixed & near & (grad < -slack))
+    return bounds_qp(lo, hi, what, n_free, tol).solve(p_upper, q)
+
+
+def _reduced_qp(p, p_upper, q, z, free, fixed, lo, hi, what, tol) -> np.ndarray:
+    """The QP over the ``free`` variables (bounded ones first) with the others at ``z``."""
+    n_box = len(lo)
+    p_ff = p_upper[free][:, free]
+    q_f = q[free] + p[free][:, np.flatnonzero(fixed)] @ z[fixed]
+    return bounds_qp(lo, hi, what, len(free) - n_box, tol).solve(p_ff.tocsc(), q_f)

@@ -7,7 +7,8 @@ therefore edge-expanded: every passenger edge ``e`` of the SUMO network becomes 
 from node ``2k`` (its start) to node ``2k + 1`` (its end), ``k`` its rank among the exported
 edges, and every SUMO connection becomes a FleetPy edge from the end of one edge to the start of
 the next, with the length and time of the junction lanes it crosses. SUMO's parallel edges then
-have nodes of their own, its turn restrictions hold, and FleetPy's fastest paths are SUMO's.
+have nodes of their own, its turn restrictions hold, and FleetPy's fastest paths are the
+project's (:func:`~sumo_scaling.core.routing.fastest_time_s`).
 """
 
 from __future__ import annotations
