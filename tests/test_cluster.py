@@ -98,54 +98,24 @@ def test_a_dask_cluster_gives_the_local_runs_bytes(
         client.close()
 
 
+def _calibrate_cli(grid_net, trips_file, out, *options):
+    cmd = [sys.executable, "-m", "sumo_scaling.cli", "calibrate", "--net", str(grid_net)]
+    cmd += ["--trips", str(trips_file), "--out", str(out), "-q", *options]
+    return subprocess.run(cmd, capture_output=True, text=True)
+
+
 def test_an_unreachable_scheduler_is_one_line_in_time(grid_net, trips_file, tmp_path):
     address = f"tcp://127.0.0.1:{_free_port()}"
     clock = time.monotonic()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sumo_scaling.cli",
-            "calibrate",
-            "--net",
-            str(grid_net),
-            "--trips",
-            str(trips_file),
-            "--folds",
-            "0",
-            "--cluster",
-            address,
-            "--out",
-            str(tmp_path / "o"),
-            "-q",
-        ],
-        capture_output=True,
-        text=True,
+    proc = _calibrate_cli(
+        grid_net, trips_file, tmp_path / "o", "--folds", "0", "--cluster", address
     )
     assert time.monotonic() - clock < 30 + 15  # the connect timeout, plus the calibration's start
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert lines[0].startswith("sumo-scaling: error: cannot reach the Dask scheduler at " + address)
     assert not (tmp_path / "o").exists()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sumo_scaling.cli",
-            "calibrate",
-            "--net",
-            str(grid_net),
-            "--trips",
-            str(trips_file),
-            "--cluster",
-            "my-laptop",
-            "--out",
-            str(tmp_path / "o"),
-            "-q",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    proc = _calibrate_cli(grid_net, trips_file, tmp_path / "o", "--cluster", "my-laptop")
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and lines == [
         "sumo-scaling: error: cluster address 'my-laptop': use tcp://HOST:PORT or local:N"

@@ -111,6 +111,8 @@ def test_export_is_atomic_and_refuses_a_foreign_folder(calibration, tmp_path):
         (["--method", "asm"], "no weight file of method 'asm'"),
         (["--calibration", tmp_path], "not a calibration directory"),
         (["--method", "xyz"], "invalid choice"),
+        (["--fleets", "0,5"], "--fleets expects positive whole numbers"),
+        (["--install", tmp_path], "--install needs --trips"),
     ):
         opts = dict(zip(args[::2], args[1::2])) | dict(zip(bad[::2], bad[1::2]))
         flat = [str(v) for kv in opts.items() for v in kv]
@@ -118,6 +120,10 @@ def test_export_is_atomic_and_refuses_a_foreign_folder(calibration, tmp_path):
         assert proc.returncode == 2, proc.stderr
         assert message in proc.stderr and "Traceback" not in proc.stderr
     assert (foreign / "notes.txt").read_text() == "mine" and len(list(foreign.iterdir())) == 1
+    proc = subprocess.run(
+        [*cmd, *map(str, args), "--trips", "--install", foreign], capture_output=True, text=True
+    )
+    assert proc.returncode == 2 and "is not a FleetPy folder" in proc.stderr, proc.stderr
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folder left
 
 

@@ -207,6 +207,10 @@ class Network:
         ends = (self.arc_to, self.arc_from) if reverse else (self.arc_from, self.arc_to)
         return sp.csr_matrix((weight, ends), shape=(self.n_edges, self.n_edges))
 
+    def time_graph(self, traveltime_s: np.ndarray) -> sp.csr_matrix:
+        """The edge graph by time: an arc costs its junction lanes' time plus its next edge's."""
+        return self.edge_graph(traveltime_s[self.arc_to] + self.arc_via_time_s)
+
     @cached_property
     def main_component(self) -> np.ndarray:
         """Edges of the edge graph's largest strongly connected part: each reaches every other."""

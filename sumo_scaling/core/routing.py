@@ -253,8 +253,10 @@ def closing_arcs(dist: np.ndarray, arcs: sp.csr_matrix) -> tuple[np.ndarray, np.
 def fastest_time_s(network: Network, traveltime_s: np.ndarray, sources: np.ndarray) -> np.ndarray:
     """Fastest time from the start of each source edge to the end of every edge (sources x
     edges; inf: unreachable) on ``traveltime_s`` per edge plus the junctions' fixed times."""
-    graph = network.edge_graph(traveltime_s[network.arc_to] + network.arc_via_time_s)
-    return dijkstra(graph, indices=np.asarray(sources)) + traveltime_s[np.asarray(sources)][:, None]
+    return (
+        dijkstra(network.time_graph(traveltime_s), indices=np.asarray(sources))
+        + traveltime_s[np.asarray(sources)][:, None]
+    )
 
 
 def findroute_distance_routes(

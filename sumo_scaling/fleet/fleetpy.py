@@ -27,6 +27,7 @@ from ..core.errors import InputError
 from ..core.network import Network
 from ..core.weights import TravelTimes
 from .operator import MAX_CANDIDATES, OperatorParams
+from .simulation import SimulationConfig
 
 EDGE_TIMES_FILE = "edges_td_att.csv"
 DEMAND_FILE = "requests.csv"
@@ -138,15 +139,21 @@ def period_folders(times: TravelTimes) -> list[tuple[int, int]]:
     return sorted(folders.items())
 
 
-def write_network(network: Network, times: TravelTimes, out_dir: str | Path, extra=None) -> Path:
+def write_network(
+    network: Network,
+    times: TravelTimes,
+    out_dir: str | Path,
+    extra=None,
+    graph: ExpandedGraph | None = None,
+) -> Path:
     """Write a FleetPy network folder for ``times`` at ``out_dir``, whole or not at all.
 
     An existing ``out_dir`` is replaced only when it is empty or holds an export of this same
     network (the same ``base/edges.csv``). ``extra(tmp_dir)`` may add files before the folder
-    is moved into place.
+    is moved into place; ``graph``: the network's, if the caller has it.
     """
     out = Path(out_dir)
-    graph = ExpandedGraph.of(network)
+    graph = graph or ExpandedGraph.of(network)
     edges = edge_table(network, graph)
     edges_csv = edges.to_csv(index=False, lineterminator="\n")
     _check_replaceable(out, edges_csv)
@@ -366,9 +373,9 @@ def export_fleetpy(
     out_dir: str | Path,
     trips: bool = False,
     net_file: str | Path | None = None,
-    fleets: tuple[int, ...] = (100,),
+    fleets: tuple[int, ...] = (SimulationConfig.fleet,),
     operator: OperatorParams = OperatorParams(),
-    drain_s: float = 1800.0,
+    drain_s: float = SimulationConfig.drain_s,
     network_type: str = "NetworkBasic",
 ) -> Path:
     """Write a calibration's ``method`` times as a FleetPy network folder at ``out_dir``; with
@@ -397,9 +404,9 @@ def write_fleetpy(
     times: TravelTimes,
     out_dir: str | Path,
     requests: pd.DataFrame | None = None,
-    fleets: tuple[int, ...] = (100,),
+    fleets: tuple[int, ...] = (SimulationConfig.fleet,),
     operator: OperatorParams = OperatorParams(),
-    drain_s: float = 1800.0,
+    drain_s: float = SimulationConfig.drain_s,
     network_type: str = "NetworkBasic",
 ) -> Path:
     """A FleetPy network folder of ``times``, and with ``requests`` (the fleet's layout, see
@@ -440,7 +447,7 @@ def write_fleetpy(
             header = sub != "vehicles"
             frame.to_csv(tmp / sub / name, index=False, header=header, lineterminator="\n")
 
-    return write_network(network, times, out, extra)
+    return write_network(network, times, out, extra, graph)
 
 
 def install_into(export_dir: str | Path, fleetpy_dir: str | Path) -> dict[str, Path]:

@@ -100,7 +100,7 @@ def write_landmarks(
 
     if network.n_other_edges:
         return None
-    graph = network.edge_graph(least_s[network.arc_to] + network.arc_via_time_s)
+    graph = network.time_graph(least_s)
     xy = network.centroid_xy
     cand = np.flatnonzero(candidates & np.isfinite(xy).all(axis=1))
     d = xy[cand] - xy[cand].mean(axis=0)
