@@ -76,6 +76,18 @@ def _calibrate(grid_net, trips_file, out, cluster=""):
     write_outputs(calibrate(load_network(grid_net), trips_file, config), out, plots=False)
 
 
+def test_trips_placed_in_chunks_as_read_give_the_bytes_of_one_piece(
+    grid_net, trips_file, tmp_path, monkeypatch
+):
+    from sumo_scaling.core import placement
+
+    _calibrate(grid_net, trips_file, tmp_path / "whole")
+    monkeypatch.setattr(placement, "CHUNK_TRIPS", 37)  # 9 chunks, the last one short
+    _calibrate(grid_net, trips_file, tmp_path / "chunks")
+    for name in OUTPUTS:
+        assert (tmp_path / "chunks" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes()
+
+
 def test_a_dask_cluster_gives_the_local_runs_bytes(
     grid_net, trips_file, scheduler, tmp_path, monkeypatch
 ):

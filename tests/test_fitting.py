@@ -143,12 +143,12 @@ def test_normal_equations_reach_the_residual_forms_optimum(midtown_net, root, mo
     _, m = used_columns(a, edges.free_time_s)
 
     def solve(ratio: float) -> tuple[float, np.ndarray]:
-        """SSM's objective, and RSM's factors at λ = 100 (a strictly convex problem)."""
+        """SSM's objective, and RSM's exact factors at λ = 100 (a strictly convex problem)."""
         monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", ratio)
         problem = RsmProblem(a, t, edges, kappa=0.1)
         assert problem.normal == (ratio == 0.0)
         x = problem.solve(0.0)
-        return float(np.sum((m @ x - t) ** 2)), problem.solve(100.0)
+        return float(np.sum((m @ x - t) ** 2)), problem._solve_exactly(100.0, None)
 
     assert len(t) > 50
     (ssm_exact, rsm_exact), (ssm_normal, rsm_normal) = solve(np.inf), solve(0.0)
@@ -184,10 +184,71 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
         # the QP's objective plus ||t||², the constant it leaves out
         value = [0.5 * z @ (full @ z) + q @ z + t @ t for z in (exact, screened)]
         assert value[1] <= value[0] + 1e-6 * value[0]
-    # RsmProblem screens on the normal equations from SCREEN_FROM edges on
+    # RsmProblem's exact solves screen on the normal equations from SCREEN_FROM edges on
     calls = []
     real = solvers.screened_box_qp
     monkeypatch.setattr(rsm, "screened_box_qp", lambda *a, **k: calls.append(1) or real(*a, **k))
     monkeypatch.setattr(rsm, "SCREEN_FROM", 0)
-    rsm.RsmProblem(a, t, edges, kappa=0.1).solve(100.0)
+    rsm.RsmProblem(a, t, edges, kappa=0.1)._solve_exactly(100.0, None)
     assert calls
+
+
+def _june_burst_busiest_period(midtown_net, root):
+    """The real June burst's busiest period on midtown: routes and durations averaged by
+    origin-destination pair, and the network's edge terms."""
+    net = load_network(midtown_net)
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    cal = calibrate(net, trips, CalibrationConfig(methods=("mfm",), folds=0, jobs=1))
+    periods = cal.trips.period.to_numpy()
+    rows = periods == np.bincount(periods).argmax()
+    key = cal.trips.origin_edge.to_numpy()[rows] + "|" + cal.trips.destination_edge[rows]
+    a, t = average_by_key(cal.route_matrix[rows], cal.trips.duration_s.to_numpy()[rows], key)
+    return a, t, EdgeTerms.of(net, 1.609, 1000.0)
+
+
+def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeypatch):
+    """On the real June burst: RSM's certified first-order solves (those of dense periods), and
+    λ = 0 at the inner fits' tolerance, reach the exact solver's objective within their gap
+    (1e-6 relative for RSM's fits); without a certificate, the exact solver's optimum is used."""
+    from scipy.linalg import solve
+
+    from sumo_scaling.calibration import solvers
+    from sumo_scaling.calibration.rsm import INNER_TOL, RsmProblem
+
+    def objective(problem: RsmProblem, strength: float, x: np.ndarray) -> float:
+        """||m x - t||² plus the prior at its best cell paces for these factors."""
+        value = float(np.sum((problem.m @ x - problem.t) ** 2))
+        if strength <= 0:
+            return value
+        upper = 2.0 * strength * problem._penalty()
+        pen = (upper + sp.triu(upper, k=1).T).tocsr()
+        k = len(x)
+        z = np.concatenate([x, solve(pen[k:, k:].toarray(), -(pen[k:, :k] @ x))])
+        return value + 0.5 * float(z @ (pen @ z))
+
+    monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)  # the path of dense periods
+    calls = []
+    real = solvers.first_order_box_lsq
+    monkeypatch.setattr(
+        "sumo_scaling.calibration.rsm.first_order_box_lsq",
+        lambda *a, **k: calls.append(z := real(*a, **k)) or z,
+    )
+    a, t, edges = _june_burst_busiest_period(midtown_net, root)
+    assert len(t) > 100
+    for strength, tol in ((0.0, INNER_TOL), (10.0, None), (100.0, None), (1000.0, None)):
+        problem = RsmProblem(a, t, edges, kappa=0.1)
+        fast = problem.solve(strength, tol)
+        exact = np.clip(problem._solve_exactly(strength, None), problem.lo, problem.hi)
+        assert np.all(fast >= problem.lo) and np.all(fast <= problem.hi)
+        gap = solvers.FIRST_ORDER_GAP if tol is None else tol
+        value = objective(problem, strength, fast)
+        assert value <= objective(problem, strength, exact) * (1 + gap)
+    assert sum(z is not None for z in calls) >= 3  # most solves certified
+    # no certificate within the iterations: the exact solver's optimum
+    monkeypatch.setattr(solvers, "FIRST_ORDER_ITERATIONS", 1)
+    monkeypatch.setattr(solvers, "POLISH_STEPS", 0)
+    problem = RsmProblem(a, t, edges, kappa=0.1)
+    x = problem.solve(10.0)
+    assert calls[-1] is None
+    exact = np.clip(problem._solve_exactly(10.0, None), problem.lo, problem.hi)
+    np.testing.assert_allclose(objective(problem, 10.0, x), objective(problem, 10.0, exact))

@@ -166,3 +166,25 @@ def test_unreadable_weight_files_are_one_clear_error(tmp_path):
     empty.write_text("<meandata></meandata>")
     with pytest.raises(InputError, match=r"empty\.xml holds no <interval>"):
         read_weight_file(empty)
+
+
+def test_chunks_rebatched_and_stacked_keep_every_row_in_order():
+    import pandas as pd
+    import scipy.sparse as sp
+
+    from sumo_scaling.core.placement import concat_consuming, rebatched, stacked_rows
+
+    frames = [
+        pd.DataFrame({"a": np.arange(i, i + n), "b": [f"e{i}"] * n})
+        for i, n in ((0, 5), (5, 0), (5, 12), (17, 3))
+    ]
+    whole = pd.concat(frames, ignore_index=True)
+    batches = list(rebatched(iter(frames), 7))
+    assert [len(b) for b in batches] == [7, 7, 6]
+    pd.testing.assert_frame_equal(concat_consuming(batches), whole)
+    assert batches == []
+    rng = np.random.default_rng(0)
+    mats = [sp.random(n, 9, density=0.3, format="csr", random_state=rng) for n in (4, 0, 6)]
+    expected = sp.vstack(mats, format="csr")
+    stacked = stacked_rows(mats)
+    assert mats == [] and (stacked != expected).nnz == 0 and stacked.shape == (10, 9)

@@ -18,10 +18,13 @@ def validate_period(period_min: float, pool: str) -> float:
 
 
 def assign_periods(
-    pickup_time: np.ndarray, period_min: float = 30.0, pool: str = "none"
+    pickup_time: np.ndarray,
+    period_min: float = 30.0,
+    pool: str = "none",
+    first_day: np.datetime64 | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.datetime64]:
-    """Period of every trip by its local wall-clock pickup time (``pool`` as in
-    :func:`sumo_scaling.core.clock.seconds_of_day`).
+    """Period of every trip by its local wall-clock pickup time (``pool`` and ``first_day`` as
+    in :func:`sumo_scaling.core.clock.seconds_of_day`).
 
     Returns
     -------
@@ -30,6 +33,6 @@ def assign_periods(
         day, and the first day.
     """
     period_s = validate_period(period_min, pool)
-    sec, day0 = seconds_of_day(pickup_time, pool)
+    sec, day0 = seconds_of_day(pickup_time, pool, first_day)
     period = np.where(sec >= 0, sec // period_s, -1).astype(np.int64)
     return period, period * period_s, day0

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,12 +18,15 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
+from ..core import placement
 from ..core.accuracy import error_stats
+from ..core.clock import seconds_of_day
 from ..core.cluster import connect
 from ..core.errors import InputError
 from ..core.network import Network, load_network
-from ..core.placement import Placement, place_trips, place_trips_on
-from ..core.trips import read_trips
+from ..core.placement import Placement, place_chunks, rebatched
+from ..core.progress import progress_bar
+from ..core.trips import ReadCounts, iter_trips
 from .config import CalibrationConfig
 from .evaluation import assign_folds, held_out_times, in_sample_times
 from .fitting import FitJob, FitRunner, fit_period, plan_jobs, run_jobs
@@ -155,31 +158,54 @@ def _read_and_place(
     progress: bool,
     client: Any,
 ) -> tuple[Placement, dict]:
-    """The trips of the pooled days, cleaned and placed on the network, with their period's
-    begin (``period_begin_s``); and what reading them counted (rows, drops, day, timings)."""
-    clock = time.perf_counter()
-    trips, dropped = read_trips(
-        trip_files, net, boundary, columns, config.trip_filter, progress=progress
-    )
-    n_read = int(trips.attrs["n_read"])
-    timings = {"read": time.perf_counter() - clock}
-    period, begin, day = assign_periods(
-        trips.pickup_time.to_numpy(), config.period_min, config.pool
-    )
+    """The trips of the pooled days, cleaned and placed on the network chunk by chunk as they
+    are read, with their period's begin (``period_begin_s``); and what reading them counted
+    (rows, drops, day, timings)."""
+    counts = ReadCounts()
     if config.pool == "weekdays":
-        dropped["outside_pool_days"] = int((period < 0).sum())
-    trips["period_begin_s"] = begin
-    trips = trips[period >= 0].reset_index(drop=True)
-    placed = None
-    if not trips.empty:
-        args = (net, trips, dropped, config.placement, config.trip_filter, progress)
-        placed = place_trips_on(client, *args) if client is not None else place_trips(*args)
-        timings.update(placed.timings_s)
+        counts.dropped["outside_pool_days"] = 0
+    first_day: list[np.datetime64] = []
+    read_s = [0.0]
+
+    def pooled(chunks: Iterator[pd.DataFrame]) -> Iterator[pd.DataFrame]:
+        """The chunks' trips of the pooled days, the time spent reading them counted."""
+        while True:
+            clock = time.perf_counter()
+            chunk = next(chunks, None)
+            read_s[0] += time.perf_counter() - clock
+            if chunk is None:
+                return
+            pickup = chunk.pickup_time.to_numpy()
+            if len(pickup):
+                first_day.append(pickup.astype("datetime64[D]").min())
+            second, _ = seconds_of_day(pickup, config.pool)
+            if config.pool == "weekdays":
+                counts.dropped["outside_pool_days"] += int((second < 0).sum())
+            yield chunk[second >= 0]
+
+    with progress_bar(progress, "read, match and route trips", " rows") as bar:
+        chunks = iter_trips(trip_files, net, boundary, columns, config.trip_filter, counts, bar=bar)
+        batches = rebatched(pooled(chunks), placement.CHUNK_TRIPS)
+        placed = place_chunks(
+            client, net, batches, counts.dropped, config.placement, config.trip_filter
+        )
     if placed is None or placed.trips.empty:
         raise InputError(
-            f"no usable trips in {trip_files}: all {n_read} rows dropped ({_nonzero(dropped)})"
+            f"no usable trips in {trip_files}: all {counts.n_read} rows dropped "
+            f"({_nonzero(counts.dropped)})"
         )
-    return placed, {"n_read": n_read, "dropped": dropped, "day": day, "timings_s": timings}
+    day = min(first_day)
+    _, begin, _ = assign_periods(
+        placed.trips.pickup_time.to_numpy(), config.period_min, config.pool, day
+    )
+    placed.trips["period_begin_s"] = begin
+    timings = {"read": read_s[0], **placed.timings_s}
+    return placed, {
+        "n_read": counts.n_read,
+        "dropped": counts.dropped,
+        "day": day,
+        "timings_s": timings,
+    }
 
 
 def _evaluate(

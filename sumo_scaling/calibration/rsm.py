@@ -12,10 +12,12 @@ from .evaluation import assign_folds
 from .methods import Fit, fill, observed_fit, used_columns
 from .problem import EdgeTerms, FitProblem, average_by_key
 from .solvers import (
+    FIRST_ORDER_GAP,
     SCREEN_FROM,
     ClarabelQp,
     bounds_qp,
     clarabel_bounded_lsq,
+    first_order_box_lsq,
     normal_equations,
     residual_qp,
     screened_box_qp,
@@ -53,11 +55,10 @@ class RsmProblem:
 
     min ||m x - t||² + λ ||d x - e h||² + λ κ ||w_cell (h - η)||² over lo <= x <= hi: ``d x`` are
     the edges' scaled times, ``e h`` the times their cells' paces ``h`` (s/m) give them, ``η`` one
-    pace for the network. QP variables: x, h, η and, unless observations outnumber edges (then
-    the trips enter through the normal equations), the trip residuals r; the penalties go into the
-    quadratic form directly. λ = 0 is SSM's QP; solves at λ > 0 with the same tolerance share one
-    Clarabel setup; on the normal equations with many edges each solve is screened, starting
-    from the previous one's factors.
+    pace for the network. λ = 0 is SSM's QP. Each solve starts from the previous one's factors:
+    by the certified first-order path, else exactly by Clarabel, with the trip residuals r as
+    variables or on the normal equations (see :func:`~.solvers.use_normal_equations`), screened
+    with many edges; exact solves at λ > 0 with the same tolerance share one Clarabel setup.
     """
 
     def __init__(self, a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms, kappa: float):
@@ -67,40 +68,64 @@ class RsmProblem:
         self.t = np.asarray(t_s, float)
         self.normal = use_normal_equations(self.m)
         self._quadratic: tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None] | None = None
+        self._penalty_upper: sp.csc_matrix | None = None
         self._n_cells = 0
         self._qps: dict[float | None, ClarabelQp] = {}
         self._last: np.ndarray | None = None  # the latest solve's factors: a screening's start
 
     def solve(self, strength: float, tol: float | None = None) -> np.ndarray:
-        """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`."""
-        if strength <= 0:
-            x = clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
-        else:
-            penalty, data, q = self._quadratic or self._build()
-            p = (2.0 * strength * penalty + data).tocsc()
-            h_eta = self._n_cells + 1  # the cells' paces h and η
-            if self.normal and len(self.used) >= SCREEN_FROM:
-                x = screened_box_qp(p, q, self.lo, self.hi, "rsm", h_eta, tol, self._last)
-            else:
-                if tol not in self._qps:
-                    self._qps[tol] = (
-                        bounds_qp(self.lo, self.hi, "rsm", h_eta, tol)
-                        if self.normal
-                        else residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
-                    )
-                x = self._qps[tol].solve(p, q)
+        """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`.
+
+        With at least half as many observations as edges (where Clarabel's factorisations are
+        large and the problem well posed), solved first by the certified first-order path
+        (:func:`first_order_box_lsq`, to ``tol`` or :data:`FIRST_ORDER_GAP`), except SSM's exact
+        fit (λ = 0 without ``tol``); otherwise, or without a certificate, by Clarabel.
+        """
+        x = None
+        if self.normal and (strength > 0 or tol is not None):
+            penalty = None
+            if strength > 0:
+                upper = 2.0 * strength * self._penalty()
+                penalty = (upper + sp.triu(upper, k=1).T).tocsr()
+            n_free = self._n_cells + 1 if strength > 0 else 0
+            gap = FIRST_ORDER_GAP if tol is None else tol
+            x = first_order_box_lsq(
+                self.m, self.t, self.lo, self.hi, penalty, n_free, gap, self._last
+            )
+        if x is None:
+            x = self._solve_exactly(strength, tol)
         self._last = x = np.clip(x[: len(self.used)], self.lo, self.hi)
         return x
+
+    def _solve_exactly(self, strength: float, tol: float | None) -> np.ndarray:
+        """The used edges' factors at λ = ``strength`` by Clarabel."""
+        k = len(self.used)
+        if strength <= 0:
+            return clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
+        penalty, data, q = self._quadratic or self._build()
+        p = (2.0 * strength * penalty + data).tocsc()
+        h_eta = self._n_cells + 1  # the cells' paces h and η
+        if self.normal and len(self.used) >= SCREEN_FROM:
+            return screened_box_qp(p, q, self.lo, self.hi, "rsm", h_eta, tol, self._last)[:k]
+        if tol not in self._qps:
+            self._qps[tol] = (
+                bounds_qp(self.lo, self.hi, "rsm", h_eta, tol)
+                if self.normal
+                else residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
+            )
+        return self._qps[tol].solve(p, q)[:k]
 
     def fit(self, strength: float, tol: float | None = None) -> Fit:
         """All edges' factors at λ = ``strength``, unobserved ones filled."""
         x = self.solve(strength, tol)
         return fill(observed_fit(self.edges.n_edges, self.used, x, strength), self.edges)
 
-    def _build(self) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None]:
+    def _penalty(self) -> sp.csc_matrix:
+        """The prior's Hessian in (x, h, η) at λ = ½, upper triangle."""
+        if self._penalty_upper is not None:
+            return self._penalty_upper
         free_time_s, edge_cells, kappa = self.edges.free_time_s, self.edges.cells, self.kappa
-        length_m = self.edges.length_m
-        used, (n, k) = self.used, self.m.shape
+        length_m, used = self.edges.length_m, self.used
         length = (free_time_s if length_m is None else length_m)[used]
         cells = edge_cells[used]
         cells = cells[:, np.flatnonzero(cells.getnnz(axis=0) > 0)]
@@ -108,9 +133,7 @@ class RsmProblem:
         e = (sp.diags(length) @ b).tocsc()
         w2 = b.T @ length**2
         dd = sp.diags(free_time_s[used])
-        n_cells = self._n_cells = e.shape[1]
-        # ½ zᵀ p z, upper triangle: the penalties' Hessian in (x, h, η), then the trips' squares:
-        # in (x, r) as ||r||², or in x by the normal equations with their linear term q
+        self._n_cells = e.shape[1]
         penalty = sp.bmat(
             [
                 [dd @ dd, -(dd @ e), None],
@@ -118,14 +141,21 @@ class RsmProblem:
                 [None, None, sp.csc_matrix([[kappa * w2.sum()]])],
             ]
         )
-        h_eta = n_cells + 1
+        self._penalty_upper = sp.triu(penalty, format="csc")
+        return self._penalty_upper
+
+    def _build(self) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None]:
+        """½ zᵀ p z + qᵀz of the exact solvers, upper triangles: the prior's Hessian, then the
+        trips' squares, in (x, r) as ||r||² or in x by the normal equations with their q."""
+        penalty = self._penalty()
+        h_eta = self._n_cells + 1
+        n, k = self.m.shape
         if self.normal:
             p_x, q_x = normal_equations(self.m, self.t)
-            penalty = sp.triu(penalty, format="csc")
             data = sp.block_diag([p_x, sp.csc_matrix((h_eta, h_eta))], format="csc")
             q = np.concatenate([q_x, np.zeros(h_eta)])
         else:
-            penalty = sp.triu(sp.block_diag([penalty, sp.csc_matrix((n, n))]), format="csc")
+            penalty = sp.block_diag([penalty, sp.csc_matrix((n, n))], format="csc")
             z = k + h_eta
             data = sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc")
             q = None

@@ -19,8 +19,9 @@ DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm"
 HIGHS_IPM_ABOVE = 2000
 #: With more observations than this per used edge, SSM's and RSM's QPs are set up on the normal
 #: equations (variables: the edges only, whatever the number of trips) instead of with one
-#: residual per observation; the same optimum, about twice as fast on dense periods (benchmark).
-NORMAL_EQUATIONS_ABOVE = 1.0
+#: residual per observation; the same optimum, 2-8x faster from half as many observations as
+#: edges on (benchmark).
+NORMAL_EQUATIONS_ABOVE = 0.5
 
 
 #: From this many bounded variables on, a QP on the normal equations is solved by screening
@@ -31,6 +32,18 @@ SCREEN_FROM = 2000
 SCREEN_GUESS_ITERATIONS = 300
 #: Rounds of reduced solves before a screened QP is solved whole.
 SCREEN_ROUNDS = 8
+
+
+#: Relative optimality gap the first-order path certifies before its result is used.
+FIRST_ORDER_GAP = 1e-6
+#: L-BFGS-B iterations of the first-order path before the exact solver takes over.
+FIRST_ORDER_ITERATIONS = 3000
+#: Iterations between two checks of the first-order path's gap.
+GAP_CHECK_EVERY = 25
+#: Newton steps over the variables off their bounds after L-BFGS-B, and conjugate-gradient
+#: iterations per step, when L-BFGS-B stops short of the gap.
+POLISH_STEPS = 3
+POLISH_CG_ITERATIONS = 200
 
 
 def use_normal_equations(m: sp.spmatrix) -> bool:
@@ -280,3 +293,141 @@ def _reduced_qp(p, p_upper, q, z, free, fixed, lo, hi, what, tol) -> np.ndarray:
     p_ff = p_upper[free][:, free]
     q_f = q[free] + p[free][:, np.flatnonzero(fixed)] @ z[fixed]
     return bounds_qp(lo, hi, what, len(free) - n_box, tol).solve(p_ff.tocsc(), q_f)
+
+
+def first_order_box_lsq(
+    m: sp.csr_matrix,
+    t: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    penalty: sp.csr_matrix | None = None,
+    n_free: int = 0,
+    rel_gap: float = FIRST_ORDER_GAP,
+    x0: np.ndarray | None = None,
+) -> np.ndarray | None:
+    """min F(z) = ||m x - t||² + ½ zᵀ penalty z over z = (x, ``n_free`` unbounded variables),
+    lo <= x <= hi, by L-BFGS-B on Jacobi-scaled variables, from ``x0`` (else the lower bounds).
+
+    Every :data:`GAP_CHECK_EVERY` iterations the unbounded variables are set to their exact
+    minimiser and the Frank-Wolfe gap Σ_e g_e (x_e - the bound g_e pushes x_e to) is computed:
+    it bounds F(z) - min F from above, so a gap within ``rel_gap`` F(z) certifies the result.
+    Where L-BFGS-B stops short of that, a few Newton steps over the variables off their bounds
+    follow. Returns z, or None when no certificate is reached (the caller then solves exactly).
+    """
+    import scipy.linalg as sla
+    import scipy.sparse.linalg as spla
+    from scipy.optimize import minimize
+
+    k = m.shape[1]
+    mt = m.T.tocsr()
+    diag = np.zeros(k + n_free)
+    diag[:k] = 2.0 * np.asarray(m.multiply(m).sum(axis=0)).ravel()
+    if penalty is not None:
+        diag += penalty.diagonal()
+    scale = np.sqrt(np.maximum(diag, 1e-12 * max(float(diag.max()), 1.0)))
+    chol = None
+    if n_free:
+        try:
+            chol = sla.cho_factor(penalty[k:, k:].toarray())
+        except (sla.LinAlgError, ValueError):
+            return None
+        coupling = penalty[k:, :k]
+
+    def value_grad(z: np.ndarray) -> tuple[float, np.ndarray]:
+        r = m @ z[:k] - t
+        grad = np.zeros_like(z)
+        grad[:k] = 2.0 * (mt @ r)
+        value = float(r @ r)
+        if penalty is not None:
+            pz = penalty @ z
+            value += 0.5 * float(z @ pz)
+            grad += pz
+        return value, grad
+
+    def projected(z: np.ndarray) -> np.ndarray:
+        z = z.copy()
+        z[:k] = np.clip(z[:k], lo, hi)
+        if chol is not None:
+            z[k:] = sla.cho_solve(chol, -(coupling @ z[:k]))
+        return z
+
+    def gap(z: np.ndarray) -> tuple[float, float, np.ndarray]:
+        value, grad = value_grad(z)
+        g, x = grad[:k], z[:k]
+        return value, float(np.where(g > 0, g * (x - lo), g * (x - hi)).sum()), grad
+
+    def certified(z: np.ndarray) -> np.ndarray | None:
+        z = projected(z)
+        value, fw, _ = gap(z)
+        return z if fw <= rel_gap * value else None
+
+    def hessian_times(v: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(v)
+        out[:k] = 2.0 * (mt @ (m @ v[:k]))
+        return out if penalty is None else out + penalty @ v
+
+    def newton_polished(z: np.ndarray) -> np.ndarray | None:
+        """Newton steps (by conjugate gradients) over the variables off their bounds."""
+        for _ in range(POLISH_STEPS):
+            z = projected(z)
+            value, fw, grad = gap(z)
+            if fw <= rel_gap * value:
+                return z
+            held = np.zeros(k + n_free, bool)
+            held[:k] = ((z[:k] <= lo) & (grad[:k] > 0)) | ((z[:k] >= hi) & (grad[:k] < 0))
+            moving = np.flatnonzero(~held)
+
+            def restricted(v, moving=moving):
+                full = np.zeros(k + n_free)
+                full[moving] = v
+                return hessian_times(full)[moving]
+
+            op = spla.LinearOperator((len(moving), len(moving)), matvec=restricted)
+            inverse = 1.0 / scale[moving] ** 2
+            pre = spla.LinearOperator(op.shape, matvec=lambda v, inverse=inverse: v * inverse)
+            if not np.any(grad[moving]):
+                return None
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step, _ = spla.cg(
+                    op, -grad[moving], rtol=1e-12, maxiter=POLISH_CG_ITERATIONS, M=pre
+                )
+            trial = z.copy()
+            trial[moving] += step
+            trial = projected(trial)
+            if not np.all(np.isfinite(trial)) or value_grad(trial)[0] > value:
+                return None
+            z = trial
+        return certified(z)
+
+    found: list[np.ndarray] = []
+    count = [0]
+
+    def check(w: np.ndarray) -> None:
+        count[0] += 1
+        if count[0] % GAP_CHECK_EVERY == 0:
+            z = certified(w / scale)
+            if z is not None:
+                found.append(z)
+                raise StopIteration
+
+    def scaled(w: np.ndarray) -> tuple[float, np.ndarray]:
+        value, grad = value_grad(w / scale)
+        return value, grad / scale
+
+    start = np.concatenate([lo if x0 is None else np.clip(x0[:k], lo, hi), np.zeros(n_free)])
+    bounds = np.column_stack(
+        [
+            np.concatenate([lo, np.full(n_free, -np.inf)]),
+            np.concatenate([hi, np.full(n_free, np.inf)]),
+        ]
+    )
+    res = minimize(
+        scaled,
+        start * scale,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=bounds * scale[:, None],
+        callback=check,
+        options={"maxiter": FIRST_ORDER_ITERATIONS, "ftol": 0.0, "gtol": 0.0, "maxcor": 10},
+    )
+    return found[0] if found else newton_polished(res.x / scale)

@@ -16,7 +16,9 @@ def validate_pool(pool: str) -> str:
     return pool
 
 
-def seconds_of_day(pickup_time: np.ndarray, pool: str = "none") -> tuple[np.ndarray, np.datetime64]:
+def seconds_of_day(
+    pickup_time: np.ndarray, pool: str = "none", first_day: np.datetime64 | None = None
+) -> tuple[np.ndarray, np.datetime64]:
     """Second of the simulated day of every local wall-clock pickup time.
 
     Parameters
@@ -27,6 +29,8 @@ def seconds_of_day(pickup_time: np.ndarray, pool: str = "none") -> tuple[np.ndar
         ``none``: seconds from midnight of the first day (later days go past 86,400);
         ``weekdays``: Monday to Friday folded onto one day by time of day (other trips get -1);
         ``all``: every day folded.
+    first_day
+        The first day, if not that of the earliest of these pickups.
 
     Returns
     -------
@@ -38,7 +42,7 @@ def seconds_of_day(pickup_time: np.ndarray, pool: str = "none") -> tuple[np.ndar
     if len(t) == 0:
         return np.zeros(0, np.int64), np.datetime64("1970-01-01")
     days = t.astype("datetime64[D]")
-    day0 = days.min()
+    day0 = days.min() if first_day is None else np.datetime64(first_day, "D")
     midnight = day0 if pool == "none" else days
     sec = (t - midnight.astype("datetime64[s]")).astype(np.int64)
     if pool == "weekdays":

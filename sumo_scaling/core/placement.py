@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,15 +61,50 @@ class Placement:
 
     @classmethod
     def joined(cls, parts: list[Placement]) -> Placement:
-        """The placements of consecutive chunks of trips as one."""
+        """The placements of consecutive chunks of trips as one. ``parts`` is emptied on the
+        way, column by column, so that memory holds the trips about once."""
         timings = {k: sum(p.timings_s[k] for p in parts) for k in ("match", "route")}
-        return cls(
-            pd.concat([p.trips for p in parts], ignore_index=True),
-            sp.vstack([p.route_matrix for p in parts], format="csr"),
-            np.concatenate([p.od_key for p in parts]),
-            np.concatenate([p.offset_m for p in parts]),
-            timings,
-        )
+        od_key = np.concatenate([p.od_key for p in parts])
+        offset = np.concatenate([p.offset_m for p in parts])
+        routes = stacked_rows([p.route_matrix for p in parts])
+        frames = [p.trips for p in parts]
+        parts.clear()
+        return cls(concat_consuming(frames), routes, od_key, offset, timings)
+
+
+def stacked_rows(matrices: list[sp.csr_matrix]) -> sp.csr_matrix:
+    """``sp.vstack`` of CSR matrices with the same columns, each released once copied (the
+    list is emptied)."""
+    n_cols = matrices[0].shape[1] if matrices else 0
+    n_rows = sum(m.shape[0] for m in matrices)
+    nnz = sum(m.nnz for m in matrices)
+    index_type = np.int32 if nnz < 2**31 else np.int64
+    indptr = np.zeros(n_rows + 1, index_type)
+    indices = np.empty(nnz, index_type)
+    data = np.empty(nnz)
+    row = pos = 0
+    matrices.reverse()
+    while matrices:
+        m = matrices.pop()
+        indptr[row + 1 : row + m.shape[0] + 1] = m.indptr[1:] + pos
+        indices[pos : pos + m.nnz] = m.indices
+        data[pos : pos + m.nnz] = m.data
+        row, pos = row + m.shape[0], pos + m.nnz
+    return sp.csr_matrix((data, indices, indptr), shape=(n_rows, n_cols))
+
+
+def concat_consuming(frames: list[pd.DataFrame]) -> pd.DataFrame:
+    """``pd.concat`` of frames with the same columns, one column at a time, each released from
+    the frames once joined (the list is emptied)."""
+    if not frames:
+        return pd.DataFrame()
+    columns = {}
+    for name in list(frames[0].columns):
+        columns[name] = pd.concat([f[name] for f in frames], ignore_index=True)
+        for f in frames:
+            del f[name]
+    frames.clear()
+    return pd.DataFrame(columns)
 
 
 def place_trips(
@@ -120,33 +156,51 @@ def place_trips(
     return Placement(trips, a, od_key, offset, timings)
 
 
-#: Trips per task when placing on a Dask cluster.
+#: Trips per chunk when trips are placed as they are read, locally or as Dask tasks.
 CHUNK_TRIPS = 50_000
 
 
-def place_trips_on(
+def rebatched(chunks: Iterable[pd.DataFrame], size: int) -> Iterator[pd.DataFrame]:
+    """The rows of ``chunks`` in order, as DataFrames of ``size`` rows (the last one shorter)."""
+    held: list[pd.DataFrame] = []
+    n = 0
+    for chunk in chunks:
+        held.append(chunk)
+        n += len(chunk)
+        while n >= size:
+            whole = pd.concat(held, ignore_index=True)
+            yield whole.iloc[:size].reset_index(drop=True)
+            held, n = [whole.iloc[size:]], n - size
+    if n:
+        yield pd.concat(held, ignore_index=True)
+
+
+def place_chunks(
     client: Any,
     net: Network,
-    trips: pd.DataFrame,
+    chunks: Iterable[pd.DataFrame],
     dropped: Counter,
     options: PlacementOptions = PlacementOptions(),
     trip_filter: TripFilter = TripFilter(),
-    progress: bool = False,
-    chunk_trips: int | None = None,
-) -> Placement:
-    """:func:`place_trips` in chunks of ``chunk_trips`` trips (default :data:`CHUNK_TRIPS`), as
-    tasks of a ``distributed.Client`` (the network sent to each worker once); the same result as
-    in one piece."""
-    from .cluster import map_tasks
+) -> Placement | None:
+    """:func:`place_trips` on each chunk of trips as it comes, in this process (``client``
+    None) or as tasks of a ``distributed.Client`` (the network sent to each worker once, a few
+    chunks out at a time), joined in order: the same result as in one piece, with only the
+    placed trips held. None when there are no chunks."""
+    if client is None:
+        parts = dict(enumerate(_place_chunk(c, net, options, trip_filter) for c in chunks))
+    else:
+        from .cluster import map_tasks
 
-    chunk_trips = chunk_trips or CHUNK_TRIPS
-    chunks = [trips.iloc[i : i + chunk_trips] for i in range(0, len(trips), chunk_trips)]
-    shared = {"net": net, "options": options, "trip_filter": trip_filter}
-    status(progress, f"match and route: {len(trips)} trips in {len(chunks)} Dask tasks")
-    parts = dict(map_tasks(client, _place_chunk, chunks, shared))
-    for i in range(len(chunks)):
-        dropped.update(parts[i][1])
-    return Placement.joined([parts[i][0] for i in range(len(chunks))])
+        shared = {"net": net, "options": options, "trip_filter": trip_filter}
+        window = 2 * max(1, len(client.scheduler_info().get("workers", {})))
+        parts = dict(map_tasks(client, _place_chunk, chunks, shared, window=window))
+    placements = []
+    for i in range(len(parts)):
+        placed, counts = parts.pop(i)
+        dropped.update(counts)
+        placements.append(placed)
+    return Placement.joined(placements) if placements else None
 
 
 def _place_chunk(trips, net, options, trip_filter) -> tuple[Placement, Counter]:

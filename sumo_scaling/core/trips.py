@@ -14,7 +14,7 @@ import csv
 import glob
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -238,6 +238,54 @@ def expand_trip_files(paths: str | Path | Sequence[str | Path]) -> list[Path]:
     return out
 
 
+@dataclass
+class ReadCounts:
+    """What reading trip files counted: rows read (malformed ones included) and drops by
+    reason."""
+
+    n_read: int = 0
+    dropped: Counter = field(default_factory=lambda: Counter({r: 0 for r in REASONS_READ}))
+
+
+def iter_trips(
+    paths: str | Path | Sequence[str | Path],
+    network: Network,
+    boundary: str | Path | None = None,
+    columns: Mapping[str, str] | None = None,
+    trip_filter: TripFilter = TripFilter(),
+    counts: ReadCounts | None = None,
+    block_bytes: int = 1 << 24,
+    bar=None,
+) -> Iterator[pd.DataFrame]:
+    """The cleaned trips of ``paths``, one chunk of a file at a time, counting into ``counts``
+    (see :func:`read_trips` for the arguments and columns); ``bar``: a progress bar of rows."""
+    paths = expand_trip_files(paths)
+    mapping = dict(TLC_2016_COLUMNS)
+    unknown = set(columns or {}) - set(mapping)
+    if unknown:
+        raise InputError(f"unknown trip field(s) {sorted(unknown)}; fields are {sorted(mapping)}")
+    mapping.update(columns or {})
+    rings = load_boundary(boundary) if boundary is not None else None
+    counts = ReadCounts() if counts is None else counts
+    needed = list(dict.fromkeys(mapping.values()))
+    for k, path in enumerate(paths):
+        path = require_file(path, "trip file")
+        malformed = counts.dropped["malformed_row"]
+        row0 = 0
+        for batch in _batches(path, needed, block_bytes, counts.dropped):
+            raw = batch.to_pandas()
+            df = pd.DataFrame({f: raw[col] for f, col in mapping.items()})
+            df["source_row"] = k * 10**10 + row0 + np.arange(len(df), dtype=np.int64)
+            row0 += len(df)
+            counts.n_read += len(df)
+            if bar is not None:
+                bar.update(len(df))
+            yield _clean_chunk(df, network, rings, trip_filter, counts.dropped)
+        if row0 == 0:
+            raise InputError(f"{path} holds no trip rows")
+        counts.n_read += counts.dropped["malformed_row"] - malformed
+
+
 def read_trips(
     paths: str | Path | Sequence[str | Path],
     network: Network,
@@ -270,32 +318,11 @@ def read_trips(
         in degrees and network metres, ``source_row`` = file index * 1e10 + data row); ``dropped``
         counts rows per reason; ``trips.attrs["n_read"]`` counts rows read, malformed ones included.
     """
-    paths = expand_trip_files(paths)
-    mapping = dict(TLC_2016_COLUMNS)
-    unknown = set(columns or {}) - set(mapping)
-    if unknown:
-        raise InputError(f"unknown trip field(s) {sorted(unknown)}; fields are {sorted(mapping)}")
-    mapping.update(columns or {})
-    rings = load_boundary(boundary) if boundary is not None else None
-    dropped: Counter = Counter({r: 0 for r in REASONS_READ})
-    parts: list[pd.DataFrame] = []
-    n_read = 0
+    counts = ReadCounts()
     with progress_bar(progress, "read trips", " rows") as bar:
-        for k, path in enumerate(paths):
-            path = require_file(path, "trip file")
-            needed = list(dict.fromkeys(mapping.values()))
-            row0 = 0
-            for batch in _batches(path, needed, block_bytes, dropped):
-                raw = batch.to_pandas()
-                df = pd.DataFrame({field: raw[col] for field, col in mapping.items()})
-                df["source_row"] = k * 10**10 + row0 + np.arange(len(df), dtype=np.int64)
-                row0 += len(df)
-                parts.append(_clean_chunk(df, network, rings, trip_filter, dropped))
-                bar.update(len(df))
-            if row0 == 0:
-                raise InputError(f"{path} holds no trip rows")
-            n_read += row0
-    n_read += dropped["malformed_row"]
+        parts = list(
+            iter_trips(paths, network, boundary, columns, trip_filter, counts, block_bytes, bar)
+        )
     trips = pd.concat(parts, ignore_index=True)
-    trips.attrs["n_read"] = n_read
-    return trips, dropped
+    trips.attrs["n_read"] = counts.n_read
+    return trips, counts.dropped
