@@ -21,8 +21,9 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 
 Usage: ``python benchmarks/run_benchmarks.py
 [--sections match,route,fit,fit_periods,dense_period,day,controller,fleet] [--day-folds 0,5]
-[--fleet-window 08:00-09:00] [--fleet-weights WEIGHTS.xml]``; sections not run keep their last
-result in the JSON file, and fleet rows of another mode, size, window or edge times stay too.
+[--fleet-window 08:00-09:00] [--fleet-weights WEIGHTS.xml] [--data-dir DIR]``; sections not run
+keep their last result in the JSON file, and fleet rows of another mode, size, window or edge
+times stay too; ``--data-dir`` keeps the synthetic trip files (and calibrations) for reruns.
 """
 
 from __future__ import annotations
@@ -447,6 +448,7 @@ def main() -> None:
     ap.add_argument("--month-days", type=int, default=22, help="weekdays of 'month'")
     ap.add_argument("--month-trips", type=int, default=300_000, help="trips per day of 'month'")
     ap.add_argument("--cluster", default="local:2", help="Dask cluster of 'month_cluster'")
+    ap.add_argument("--data-dir", default="", help="keep the synthetic trip files here for reruns")
     args = ap.parse_args()
     sections = args.sections.split(",")
     net_file = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
@@ -474,7 +476,8 @@ def main() -> None:
         kept.update({key(r): r for r in rows})
         result["fleet"] = sorted(kept.values(), key=key)
     with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
+        tmp = Path(args.data_dir or d)
+        tmp.mkdir(parents=True, exist_ok=True)
         calibration = {"match", "route", "fit", "day"} & set(sections)
         day_file = _day_file(tmp, args.day_trips) if calibration else None
         trips = read_trips(day_file, net, BOUNDARY)[0] if {"match", "route"} & calibration else None

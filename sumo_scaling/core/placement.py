@@ -156,8 +156,10 @@ def place_trips(
     return Placement(trips, a, od_key, offset, timings)
 
 
-#: Trips per chunk when trips are placed as they are read, locally or as Dask tasks.
-CHUNK_TRIPS = 50_000
+#: Trips per chunk when trips are placed as they are read, locally or as Dask tasks: enough that
+#: the router's one Dijkstra search per origin edge and chunk serves many trips (a dense day's
+#: routing took twice as long in chunks of 50,000), few enough to bound the memory of a chunk.
+CHUNK_TRIPS = 200_000
 
 
 def rebatched(chunks: Iterable[pd.DataFrame], size: int) -> Iterator[pd.DataFrame]:
