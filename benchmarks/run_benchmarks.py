@@ -11,7 +11,9 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
   08:00-08:30 trips with 150 m jitter, most with an origin-destination pair of their own);
 - ``paper``, ``month``, ``month_cluster``: synthetic weekdays (150 m jitter) end to end, all four
   methods, 5 folds: two days at ``--pool none`` (the paper's workload), a month of weekdays pooled,
-  and the month again on a Dask cluster (``--cluster``, default ``local:2``);
+  and the month again on a Dask cluster (``--cluster``, default ``local:2``); ``month_volume``:
+  the month's trips with MFM, SSM and RSM and no folds (reading, placing and memory at a month's
+  volume);
 - ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
   end through the CLI, wall time and peak memory;
 - ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
@@ -333,16 +335,27 @@ def _distinct_od_share(out: Path) -> float:
     return round(float((counts == 1).sum() / len(busiest)), 3)
 
 
-def bench_workload(tmp: Path, days: int, trips_per_day: int, pool: str, cluster: str = "") -> dict:
-    """Synthetic weekdays calibrated end to end: all four methods, 5 folds, periods by ``pool``."""
+def bench_workload(
+    tmp: Path,
+    days: int,
+    trips_per_day: int,
+    pool: str,
+    cluster: str = "",
+    methods: str = "mfm,ssm,asm,rsm",
+    folds: int = 5,
+) -> dict:
+    """Synthetic weekdays calibrated end to end, periods by ``pool``."""
     files = _weekday_files(tmp, days, trips_per_day)
-    out = tmp / f"workload_{days}_{pool}_{cluster.replace(':', '')}"
-    options = ["--pool", pool, "--folds", "5"] + (["--cluster", cluster] if cluster else [])
+    out = tmp / f"workload_{days}_{pool}_{cluster.replace(':', '')}_{methods}_{folds}"
+    options = ["--pool", pool, "--folds", str(folds), "--methods", methods]
+    options += ["--cluster", cluster] if cluster else []
     wall, peak, summary = _calibrate_cli(files, out, *options)
     row = {
         "days": days,
         "trips_per_day": trips_per_day,
         "pool": pool,
+        "methods": methods,
+        "folds": folds,
         "cluster": cluster or "local processes",
         "rows": summary["n_trips_read"],
         "trips_used": summary["n_trips_used"],
@@ -493,14 +506,16 @@ def main() -> None:
             result["fit_periods"] = bench_fit_periods(net)
         if "dense_period" in sections:
             result["dense_period"] = bench_dense_period(net, tmp)
+        month = (args.month_days, args.month_trips, "weekdays")
         workloads = {
             "paper": (2, args.paper_trips, "none", ""),
-            "month": (args.month_days, args.month_trips, "weekdays", ""),
-            "month_cluster": (args.month_days, args.month_trips, "weekdays", args.cluster),
+            "month": (*month, ""),
+            "month_cluster": (*month, args.cluster),
+            "month_volume": (*month, "", "mfm,ssm,rsm", 0),
         }
-        for name, (days, n, pool, cluster) in workloads.items():
+        for name, (days, n, pool, *rest) in workloads.items():
             if name in sections:
-                result[name] = bench_workload(tmp, days, n, pool, cluster)
+                result[name] = bench_workload(tmp, days, n, pool, *rest)
         if "day" in sections:
             result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
             for r in result["day"]:
@@ -546,12 +561,13 @@ def print_table(result: dict) -> None:
             f"| weekday {d['rows']:,} rows ({d['trips_used']:,} used), {d['folds']} folds | "
             f"{d['wall_s']} s, peak {d['peak_rss_gib']} GiB |"
         )
-    for name in ("paper", "month", "month_cluster"):
+    for name in ("paper", "month", "month_cluster", "month_volume"):
         if name in result:
             w = result[name]
             print(
                 f"| {name}: {w['days']} x {w['trips_per_day']:,} trips, --pool {w['pool']}, "
-                f"{w['periods']} periods, 4 methods, 5 folds, {w['cluster']} | "
+                f"{w['periods']} periods, {w.get('methods', 'mfm,ssm,asm,rsm')}, "
+                f"{w.get('folds', 5)} folds, {w['cluster']} | "
                 f"{w['wall_s']} s, peak {w['peak_rss_gib']} GiB |"
             )
     for c in result.get("controller", []):

@@ -121,7 +121,7 @@ class RsmProblem:
         return fill(observed_fit(self.edges.n_edges, self.used, x, strength), self.edges)
 
     def _penalty(self) -> sp.csc_matrix:
-        """The prior's Hessian in (x, h, η) at λ = ½, upper triangle."""
+        """The prior's matrix in (x, h, η), upper triangle: the prior at λ is λ zᵀ(it)z."""
         if self._penalty_upper is not None:
             return self._penalty_upper
         free_time_s, edge_cells, kappa = self.edges.free_time_s, self.edges.cells, self.kappa

@@ -308,126 +308,146 @@ def first_order_box_lsq(
     """min F(z) = ||m x - t||² + ½ zᵀ penalty z over z = (x, ``n_free`` unbounded variables),
     lo <= x <= hi, by L-BFGS-B on Jacobi-scaled variables, from ``x0`` (else the lower bounds).
 
-    Every :data:`GAP_CHECK_EVERY` iterations the unbounded variables are set to their exact
-    minimiser and the Frank-Wolfe gap Σ_e g_e (x_e - the bound g_e pushes x_e to) is computed:
-    it bounds F(z) - min F from above, so a gap within ``rel_gap`` F(z) certifies the result.
-    Where L-BFGS-B stops short of that, a few Newton steps over the variables off their bounds
-    follow. Returns z, or None when no certificate is reached (the caller then solves exactly).
+    Every :data:`GAP_CHECK_EVERY` iterations the result so far is certified
+    (:meth:`BoxLeastSquares.certified`); where L-BFGS-B stops short of ``rel_gap``, a few Newton
+    steps follow. Returns z, or None when no certificate is reached (the caller then solves
+    exactly).
     """
-    import scipy.linalg as sla
-    import scipy.sparse.linalg as spla
     from scipy.optimize import minimize
 
-    k = m.shape[1]
-    mt = m.T.tocsr()
-    diag = np.zeros(k + n_free)
-    diag[:k] = 2.0 * np.asarray(m.multiply(m).sum(axis=0)).ravel()
-    if penalty is not None:
-        diag += penalty.diagonal()
-    scale = np.sqrt(np.maximum(diag, 1e-12 * max(float(diag.max()), 1.0)))
-    chol = None
-    if n_free:
-        try:
-            chol = sla.cho_factor(penalty[k:, k:].toarray())
-        except (sla.LinAlgError, ValueError):
-            return None
-        coupling = penalty[k:, :k]
-
-    def value_grad(z: np.ndarray) -> tuple[float, np.ndarray]:
-        r = m @ z[:k] - t
-        grad = np.zeros_like(z)
-        grad[:k] = 2.0 * (mt @ r)
-        value = float(r @ r)
-        if penalty is not None:
-            pz = penalty @ z
-            value += 0.5 * float(z @ pz)
-            grad += pz
-        return value, grad
-
-    def projected(z: np.ndarray) -> np.ndarray:
-        z = z.copy()
-        z[:k] = np.clip(z[:k], lo, hi)
-        if chol is not None:
-            z[k:] = sla.cho_solve(chol, -(coupling @ z[:k]))
-        return z
-
-    def gap(z: np.ndarray) -> tuple[float, float, np.ndarray]:
-        value, grad = value_grad(z)
-        g, x = grad[:k], z[:k]
-        return value, float(np.where(g > 0, g * (x - lo), g * (x - hi)).sum()), grad
-
-    def certified(z: np.ndarray) -> np.ndarray | None:
-        z = projected(z)
-        value, fw, _ = gap(z)
-        return z if fw <= rel_gap * value else None
-
-    def hessian_times(v: np.ndarray) -> np.ndarray:
-        out = np.zeros_like(v)
-        out[:k] = 2.0 * (mt @ (m @ v[:k]))
-        return out if penalty is None else out + penalty @ v
-
-    def newton_polished(z: np.ndarray) -> np.ndarray | None:
-        """Newton steps (by conjugate gradients) over the variables off their bounds."""
-        for _ in range(POLISH_STEPS):
-            z = projected(z)
-            value, fw, grad = gap(z)
-            if fw <= rel_gap * value:
-                return z
-            held = np.zeros(k + n_free, bool)
-            held[:k] = ((z[:k] <= lo) & (grad[:k] > 0)) | ((z[:k] >= hi) & (grad[:k] < 0))
-            moving = np.flatnonzero(~held)
-
-            def restricted(v, moving=moving):
-                full = np.zeros(k + n_free)
-                full[moving] = v
-                return hessian_times(full)[moving]
-
-            op = spla.LinearOperator((len(moving), len(moving)), matvec=restricted)
-            inverse = 1.0 / scale[moving] ** 2
-            pre = spla.LinearOperator(op.shape, matvec=lambda v, inverse=inverse: v * inverse)
-            if not np.any(grad[moving]):
-                return None
-            with np.errstate(divide="ignore", invalid="ignore"):
-                step, _ = spla.cg(
-                    op, -grad[moving], rtol=1e-12, maxiter=POLISH_CG_ITERATIONS, M=pre
-                )
-            trial = z.copy()
-            trial[moving] += step
-            trial = projected(trial)
-            if not np.all(np.isfinite(trial)) or value_grad(trial)[0] > value:
-                return None
-            z = trial
-        return certified(z)
-
+    try:
+        problem = BoxLeastSquares(m, t, lo, hi, penalty, n_free)
+    except (np.linalg.LinAlgError, ValueError):  # unbounded variables not strictly convex
+        return None
+    scale = problem.scale
     found: list[np.ndarray] = []
     count = [0]
 
     def check(w: np.ndarray) -> None:
         count[0] += 1
         if count[0] % GAP_CHECK_EVERY == 0:
-            z = certified(w / scale)
+            z = problem.certified(w / scale, rel_gap)
             if z is not None:
                 found.append(z)
                 raise StopIteration
 
     def scaled(w: np.ndarray) -> tuple[float, np.ndarray]:
-        value, grad = value_grad(w / scale)
+        value, grad = problem.value_grad(w / scale)
         return value, grad / scale
 
-    start = np.concatenate([lo if x0 is None else np.clip(x0[:k], lo, hi), np.zeros(n_free)])
-    bounds = np.column_stack(
-        [
-            np.concatenate([lo, np.full(n_free, -np.inf)]),
-            np.concatenate([hi, np.full(n_free, np.inf)]),
-        ]
-    )
+    start = np.concatenate([lo if x0 is None else np.clip(x0[: len(lo)], lo, hi), np.zeros(n_free)])
     res = minimize(
         scaled,
         start * scale,
         jac=True,
         method="L-BFGS-B",
-        bounds=bounds * scale[:, None],
+        bounds=problem.bounds * scale[:, None],
         callback=check,
         options={"maxiter": FIRST_ORDER_ITERATIONS, "ftol": 0.0, "gtol": 0.0, "maxcor": 10},
     )
-    return found[0] if found else newton_polished(res.x / scale)
+    return found[0] if found else problem.newton_polished(res.x / scale, rel_gap)
+
+
+class BoxLeastSquares:
+    """F(z) = ||m x - t||² + ½ zᵀ penalty z over z = (x, ``n_free`` unbounded variables),
+    lo <= x <= hi: value, gradient, Hessian products, and the certificate of a point.
+
+    ``scale``: the square root of the Hessian's diagonal. The unbounded variables' block of
+    ``penalty`` must be positive definite (else LinAlgError).
+    """
+
+    def __init__(self, m, t, lo, hi, penalty: sp.csr_matrix | None, n_free: int):
+        import scipy.linalg as sla
+
+        self.m, self.mt, self.t, self.lo, self.hi = m, m.T.tocsr(), t, lo, hi
+        self.penalty, self.k, self.n = penalty, m.shape[1], m.shape[1] + n_free
+        diag = np.zeros(self.n)
+        diag[: self.k] = 2.0 * np.asarray(m.multiply(m).sum(axis=0)).ravel()
+        if penalty is not None:
+            diag += penalty.diagonal()
+        self.scale = np.sqrt(np.maximum(diag, 1e-12 * max(float(diag.max()), 1.0)))
+        self.bounds = np.column_stack(
+            [
+                np.concatenate([lo, np.full(n_free, -np.inf)]),
+                np.concatenate([hi, np.full(n_free, np.inf)]),
+            ]
+        )
+        self._chol = sla.cho_factor(penalty[self.k :, self.k :].toarray()) if n_free else None
+
+    def value_grad(self, z: np.ndarray) -> tuple[float, np.ndarray]:
+        k = self.k
+        r = self.m @ z[:k] - self.t
+        grad = np.zeros_like(z)
+        grad[:k] = 2.0 * (self.mt @ r)
+        value = float(r @ r)
+        if self.penalty is not None:
+            pz = self.penalty @ z
+            value += 0.5 * float(z @ pz)
+            grad += pz
+        return value, grad
+
+    def hessian_times(self, v: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(v)
+        out[: self.k] = 2.0 * (self.mt @ (self.m @ v[: self.k]))
+        return out if self.penalty is None else out + self.penalty @ v
+
+    def projected(self, z: np.ndarray) -> np.ndarray:
+        """z with x clipped to the box and the unbounded variables at their exact minimiser."""
+        import scipy.linalg as sla
+
+        k, z = self.k, z.copy()
+        z[:k] = np.clip(z[:k], self.lo, self.hi)
+        if self._chol is not None:
+            z[k:] = sla.cho_solve(self._chol, -(self.penalty[k:, :k] @ z[:k]))
+        return z
+
+    def gap(self, z: np.ndarray) -> tuple[float, float, np.ndarray]:
+        """F(z), the Frank-Wolfe gap Σ_e g_e (x_e - the bound g_e pushes x_e to) and the
+        gradient g, at a z whose unbounded variables are at their minimiser: for convex F the
+        gap bounds F(z) - min F from above."""
+        value, grad = self.value_grad(z)
+        g, x = grad[: self.k], z[: self.k]
+        return value, float(np.where(g > 0, g * (x - self.lo), g * (x - self.hi)).sum()), grad
+
+    def certified(self, z: np.ndarray, rel_gap: float) -> np.ndarray | None:
+        """The projection of z if its gap is within ``rel_gap`` F, else None."""
+        z = self.projected(z)
+        value, fw, _ = self.gap(z)
+        return z if fw <= rel_gap * value else None
+
+    def newton_polished(self, z: np.ndarray, rel_gap: float) -> np.ndarray | None:
+        """Up to :data:`POLISH_STEPS` Newton steps (by conjugate gradients) over the variables
+        not held at a bound, until z is certified; None if a step does not lower F."""
+        import scipy.sparse.linalg as spla
+
+        k = self.k
+        for _ in range(POLISH_STEPS):
+            z = self.projected(z)
+            value, fw, grad = self.gap(z)
+            if fw <= rel_gap * value:
+                return z
+            held = np.zeros(self.n, bool)
+            held[:k] = ((z[:k] <= self.lo) & (grad[:k] > 0)) | ((z[:k] >= self.hi) & (grad[:k] < 0))
+            moving = np.flatnonzero(~held)
+            if not np.any(grad[moving]):
+                return None
+
+            def restricted(v, moving=moving):
+                full = np.zeros(self.n)
+                full[moving] = v
+                return self.hessian_times(full)[moving]
+
+            op = spla.LinearOperator((len(moving), len(moving)), matvec=restricted)
+            inverse = 1.0 / self.scale[moving] ** 2
+            pre = spla.LinearOperator(op.shape, matvec=lambda v, inverse=inverse: v * inverse)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step, _ = spla.cg(
+                    op, -grad[moving], rtol=1e-12, maxiter=POLISH_CG_ITERATIONS, M=pre
+                )
+            trial = z.copy()
+            trial[moving] += step
+            trial = self.projected(trial)
+            if not np.all(np.isfinite(trial)) or self.value_grad(trial)[0] > value:
+                return None
+            z = trial
+        return self.certified(z, rel_gap)
