@@ -69,6 +69,7 @@ class RsmProblem:
         self.normal = use_normal_equations(self.m)
         self._quadratic: tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None] | None = None
         self._penalty_upper: sp.csc_matrix | None = None
+        self._penalty_whole: sp.csr_matrix | None = None
         self._n_cells = 0
         self._qps: dict[float | None, ClarabelQp] = {}
         self._last: np.ndarray | None = None  # the latest solve's factors: a screening's start
@@ -83,10 +84,7 @@ class RsmProblem:
         """
         x = None
         if self.normal and (strength > 0 or tol is not None):
-            penalty = None
-            if strength > 0:
-                upper = 2.0 * strength * self._penalty()
-                penalty = (upper + sp.triu(upper, k=1).T).tocsr()
+            penalty = 2.0 * strength * self._symmetric_penalty() if strength > 0 else None
             n_free = self._n_cells + 1 if strength > 0 else 0
             gap = FIRST_ORDER_GAP if tol is None else tol
             x = first_order_box_lsq(
@@ -143,6 +141,13 @@ class RsmProblem:
         )
         self._penalty_upper = sp.triu(penalty, format="csc")
         return self._penalty_upper
+
+    def _symmetric_penalty(self) -> sp.csr_matrix:
+        """:meth:`_penalty` whole, built once."""
+        if self._penalty_whole is None:
+            upper = self._penalty()
+            self._penalty_whole = (upper + sp.triu(upper, k=1).T).tocsr()
+        return self._penalty_whole
 
     def _build(self) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None]:
         """½ zᵀ p z + qᵀz of the exact solvers, upper triangles: the prior's Hessian, then the

@@ -373,6 +373,7 @@ class BoxLeastSquares:
             ]
         )
         self._chol = sla.cho_factor(penalty[self.k :, self.k :].toarray()) if n_free else None
+        self._coupling = penalty[self.k :, : self.k] if n_free else None
 
     def value_grad(self, z: np.ndarray) -> tuple[float, np.ndarray]:
         k = self.k
@@ -398,7 +399,7 @@ class BoxLeastSquares:
         k, z = self.k, z.copy()
         z[:k] = np.clip(z[:k], self.lo, self.hi)
         if self._chol is not None:
-            z[k:] = sla.cho_solve(self._chol, -(self.penalty[k:, :k] @ z[:k]))
+            z[k:] = sla.cho_solve(self._chol, -(self._coupling @ z[:k]))
         return z
 
     def gap(self, z: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -421,9 +422,9 @@ class BoxLeastSquares:
         import scipy.sparse.linalg as spla
 
         k = self.k
+        z = self.projected(z)
+        value, fw, grad = self.gap(z)
         for _ in range(POLISH_STEPS):
-            z = self.projected(z)
-            value, fw, grad = self.gap(z)
             if fw <= rel_gap * value:
                 return z
             held = np.zeros(self.n, bool)
@@ -447,7 +448,10 @@ class BoxLeastSquares:
             trial = z.copy()
             trial[moving] += step
             trial = self.projected(trial)
-            if not np.all(np.isfinite(trial)) or self.value_grad(trial)[0] > value:
+            if not np.all(np.isfinite(trial)):
                 return None
-            z = trial
-        return self.certified(z, rel_gap)
+            trial_value, trial_fw, trial_grad = self.gap(trial)
+            if trial_value > value:
+                return None
+            z, value, fw, grad = trial, trial_value, trial_fw, trial_grad
+        return z if fw <= rel_gap * value else None

@@ -190,19 +190,17 @@ def place_chunks(
     chunks out at a time), joined in order: the same result as in one piece, with only the
     placed trips held. None when there are no chunks."""
     if client is None:
-        parts = dict(enumerate(_place_chunk(c, net, options, trip_filter) for c in chunks))
+        parts = [_place_chunk(c, net, options, trip_filter) for c in chunks]
     else:
         from .cluster import map_tasks
 
         shared = {"net": net, "options": options, "trip_filter": trip_filter}
         window = 2 * max(1, len(client.scheduler_info().get("workers", {})))
-        parts = dict(map_tasks(client, _place_chunk, chunks, shared, window=window))
-    placements = []
-    for i in range(len(parts)):
-        placed, counts = parts.pop(i)
+        done = dict(map_tasks(client, _place_chunk, chunks, shared, window=window))
+        parts = [done.pop(i) for i in range(len(done))]  # in the chunks' order
+    for _, counts in parts:
         dropped.update(counts)
-        placements.append(placed)
-    return Placement.joined(placements) if placements else None
+    return Placement.joined([placed for placed, _ in parts]) if parts else None
 
 
 def _place_chunk(trips, net, options, trip_filter) -> tuple[Placement, Counter]:
