@@ -107,6 +107,22 @@ def test_solvers_agree_on_the_objective(method, solvers):
     np.testing.assert_allclose(losses[0], losses[1], rtol=1e-4)
 
 
+def test_asm_dual_lp_reaches_the_primal_lp_optimum():
+    from sumo_scaling.calibration import solvers
+
+    rng = np.random.default_rng(3)
+    m = sp.random(3000, 400, density=0.03, random_state=3, format="csr")
+    m.data[:] = rng.uniform(5, 30, m.nnz)
+    truth = rng.uniform(1, 4, 400)
+    t = m @ truth + rng.laplace(0, 20, 3000)
+    lo, hi = np.ones(400), np.full(400, 2.5)
+    assert 3000 > solvers.DUAL_LP_ABOVE * 400
+    dual = solvers.solve_absolute(m, t, lo, hi, "highs-ipm")
+    primal = solvers._absolute_by_primal_lp(m, t, lo, hi, "highs-ds")
+    assert np.all(dual >= lo) and np.all(dual <= hi) and (dual == hi).sum() > 20
+    np.testing.assert_allclose(np.abs(m @ dual - t).sum(), np.abs(m @ primal - t).sum(), rtol=1e-9)
+
+
 def test_a_failed_fit_is_reported_and_falls_back_to_mfm(grid_net, tmp_path, monkeypatch):
     from sumo_scaling.calibration import methods
     from sumo_scaling.calibration.solvers import FitError

@@ -17,6 +17,10 @@ SOLVERS = {
 DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm": "clarabel"}
 #: Above this many observations HiGHS's interior point beats its dual simplex (benchmark).
 HIGHS_IPM_ABOVE = 2000
+#: With more observations than this per used edge, ASM's interior point solves the LP's dual
+#: (one row per edge) instead of the primal (one row per observation): 3.2x faster at 7
+#: observations per edge, 1.4x at 1.8, 0.9x at 1.2 (benchmark).
+DUAL_LP_ABOVE = 1.5
 #: With more observations than this per used edge, SSM's and RSM's QPs are set up on the normal
 #: equations (variables: the edges only, whatever the number of trips) instead of with one
 #: residual per observation; the same optimum, 2-8x faster from half as many observations as
@@ -79,6 +83,16 @@ def solve_squares(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarra
 def solve_absolute(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, solver: str):
     if not solver.startswith("highs"):
         return _cvxpy_solve(m, t, lo, hi, loss="abs")
+    n, k = m.shape
+    if solver == "highs":
+        solver = "highs-ipm" if n > HIGHS_IPM_ABOVE else "highs-ds"
+    if solver == "highs-ipm" and n > DUAL_LP_ABOVE * k:
+        return _absolute_by_dual_lp(m, t, lo, hi)
+    return _absolute_by_primal_lp(m, t, lo, hi, solver)
+
+
+def _absolute_by_primal_lp(m, t, lo, hi, solver: str) -> np.ndarray:
+    """min 1ᵀ(r⁺ + r⁻) s.t. m x + r⁺ - r⁻ = t, lo <= x <= hi, r± >= 0: one row per observation."""
     from scipy.optimize import linprog
 
     n, k = m.shape
@@ -88,12 +102,30 @@ def solve_absolute(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarr
     bounds = np.column_stack(
         [np.concatenate([lo, np.zeros(2 * n)]), np.concatenate([hi, np.full(2 * n, np.inf)])]
     )
-    if solver == "highs":
-        solver = "highs-ipm" if n > HIGHS_IPM_ABOVE else "highs-ds"
     res = linprog(c, A_eq=a_eq, b_eq=t, bounds=bounds, method=solver)
     if res.status != 0:
         raise FitError(f"HiGHS failed: {res.message}")
     return res.x[:k]
+
+
+def _absolute_by_dual_lp(m, t, lo, hi) -> np.ndarray:
+    """The LP dual, one row per edge: with x = lo + z and b = t - m lo,
+    max bᵀy - (hi - lo)ᵀs s.t. mᵀy - s <= 0, -1 <= y <= 1, s >= 0; z is minus the rows' duals."""
+    from scipy.optimize import linprog
+
+    n, k = m.shape
+    a_ub = sp.hstack([m.T, -sp.identity(k)], format="csc")
+    c = np.concatenate([m @ lo - t, hi - lo])
+    bounds = np.column_stack(
+        [
+            np.concatenate([-np.ones(n), np.zeros(k)]),
+            np.concatenate([np.ones(n), np.full(k, np.inf)]),
+        ]
+    )
+    res = linprog(c, A_ub=a_ub, b_ub=np.zeros(k), bounds=bounds, method="highs-ipm")
+    if res.status != 0:
+        raise FitError(f"HiGHS failed: {res.message}")
+    return lo + np.clip(-res.ineqlin.marginals, 0.0, hi - lo)
 
 
 def _cvxpy_solve(m, t, lo, hi, loss: str) -> np.ndarray:
