@@ -19,7 +19,7 @@ DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm"
 HIGHS_IPM_ABOVE = 2000
 #: With more observations than this per used edge, ASM's interior point solves the LP's dual
 #: (one row per edge) instead of the primal (one row per observation): 3.2x faster at 7
-#: observations per edge, 1.4x at 1.8, 0.9x at 1.2 (benchmark).
+#: observations per edge, 1.4x at 1.8, 0.9x at 1.2 (README, benchmarks).
 DUAL_LP_ABOVE = 1.5
 #: With more observations than this per used edge, SSM's and RSM's QPs are set up on the normal
 #: equations (variables: the edges only, whatever the number of trips) instead of with one
