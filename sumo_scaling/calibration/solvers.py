@@ -93,39 +93,42 @@ def solve_absolute(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarr
 
 def _absolute_by_primal_lp(m, t, lo, hi, solver: str) -> np.ndarray:
     """min 1ᵀ(r⁺ + r⁻) s.t. m x + r⁺ - r⁻ = t, lo <= x <= hi, r± >= 0: one row per observation."""
-    from scipy.optimize import linprog
-
     n, k = m.shape
     eye = sp.identity(n, format="csr")
-    a_eq = sp.hstack([m, eye, -eye], format="csc")
-    c = np.concatenate([np.zeros(k), np.ones(2 * n)])
-    bounds = np.column_stack(
-        [np.concatenate([lo, np.zeros(2 * n)]), np.concatenate([hi, np.full(2 * n, np.inf)])]
+    res = _highs(
+        np.concatenate([np.zeros(k), np.ones(2 * n)]),
+        np.concatenate([lo, np.zeros(2 * n)]),
+        np.concatenate([hi, np.full(2 * n, np.inf)]),
+        solver,
+        A_eq=sp.hstack([m, eye, -eye], format="csc"),
+        b_eq=t,
     )
-    res = linprog(c, A_eq=a_eq, b_eq=t, bounds=bounds, method=solver)
-    if res.status != 0:
-        raise FitError(f"HiGHS failed: {res.message}")
     return res.x[:k]
 
 
 def _absolute_by_dual_lp(m, t, lo, hi) -> np.ndarray:
     """The LP dual, one row per edge: with x = lo + z and b = t - m lo,
     max bᵀy - (hi - lo)ᵀs s.t. mᵀy - s <= 0, -1 <= y <= 1, s >= 0; z is minus the rows' duals."""
+    n, k = m.shape
+    res = _highs(
+        np.concatenate([m @ lo - t, hi - lo]),
+        np.concatenate([-np.ones(n), np.zeros(k)]),
+        np.concatenate([np.ones(n), np.full(k, np.inf)]),
+        "highs-ipm",
+        A_ub=sp.hstack([m.T, -sp.identity(k)], format="csc"),
+        b_ub=np.zeros(k),
+    )
+    return lo + np.clip(-res.ineqlin.marginals, 0.0, hi - lo)
+
+
+def _highs(c, lower, upper, method: str, **constraints):
+    """scipy's linprog by HiGHS over lower <= variables <= upper; FitError unless optimal."""
     from scipy.optimize import linprog
 
-    n, k = m.shape
-    a_ub = sp.hstack([m.T, -sp.identity(k)], format="csc")
-    c = np.concatenate([m @ lo - t, hi - lo])
-    bounds = np.column_stack(
-        [
-            np.concatenate([-np.ones(n), np.zeros(k)]),
-            np.concatenate([np.ones(n), np.full(k, np.inf)]),
-        ]
-    )
-    res = linprog(c, A_ub=a_ub, b_ub=np.zeros(k), bounds=bounds, method="highs-ipm")
+    res = linprog(c, bounds=np.column_stack([lower, upper]), method=method, **constraints)
     if res.status != 0:
         raise FitError(f"HiGHS failed: {res.message}")
-    return lo + np.clip(-res.ineqlin.marginals, 0.0, hi - lo)
+    return res
 
 
 def _cvxpy_solve(m, t, lo, hi, loss: str) -> np.ndarray:
