@@ -16,6 +16,10 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
   volume);
 - ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
   end through the CLI, wall time and peak memory;
+- ``replay``: driving speeds tuned with SUMO in the loop (``sumo-config``) on the June 2016
+  burst, 21:00-21:30, for the ASM, SSM and RSM networks in meso and micro: the last round's
+  replay against the calibrated and the recorded times, the check of the written config with plain
+  ``sumo``, SUMO runs and wall time;
 - ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
 - ``fleet``: whole fleet simulations at realistic demand (the March weekday resampled to
   ~300,000 requests a day), 1,500 and 7,500 taxis, meso and micro, as real-time factor; on
@@ -371,6 +375,50 @@ def bench_workload(
     return row
 
 
+def bench_replay(tmp: Path, methods=("asm", "ssm", "rsm"), modes=("meso", "micro")) -> list:
+    """``sumo-config`` on the June burst's calibration, per method and SUMO mode."""
+    from sumo_scaling.fleet.simulation import SimulationConfig
+    from sumo_scaling.fleet.sumocfg import write_calibrated_config
+
+    cal = tmp / "june-calibration"
+    if not (cal / "summary.json").is_file():
+        _calibrate_cli(
+            [str(ROOT / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv")],
+            cal,
+            "--methods",
+            ",".join(methods),
+            "--folds",
+            "0",
+        )
+    rows = []
+    for method in methods:
+        for mode in modes:
+            clock = time.perf_counter()
+            config = SimulationConfig(meso=mode == "meso")
+            report = write_calibrated_config(cal, method, tmp / f"cfg-{method}-{mode}", config)
+            last, check = report["rounds"][-1], report["config_check"]
+            row = {
+                "method": method,
+                "mode": mode,
+                "trips": last["trips"],
+                "first_round": report["rounds"][0]["simulated_vs_calibrated"],
+                "simulated_vs_calibrated": last["simulated_vs_calibrated"],
+                "simulated_over_calibrated": last["simulated_over_calibrated"],
+                "simulated_vs_recorded": last["simulated_vs_recorded"],
+                "calibrated_vs_recorded": last["calibrated_vs_recorded"],
+                "waiting_share": last["waiting_share"],
+                "plain_sumo": {
+                    k: check[k] for k in ("simulated_vs_calibrated", "simulated_vs_recorded")
+                },
+                "plain_sumo_over_calibrated": check["simulated_over_calibrated"],
+                "sumo_runs": report["sumo_runs"],
+                "wall_s": round(time.perf_counter() - clock, 1),
+            }
+            print("replay", row, flush=True)
+            rows.append(row)
+    return rows
+
+
 def bench_controller(net, factor: float, repeats: int = 20) -> dict:
     """One batch on edge times of ``factor`` x free flow (Manhattan's MFM factors are 2-3)."""
     from sumo_scaling.fleet.operator import FleetController
@@ -516,6 +564,8 @@ def main() -> None:
         for name, (days, n, pool, *rest) in workloads.items():
             if name in sections:
                 result[name] = bench_workload(tmp, days, n, pool, *rest)
+        if "replay" in sections:
+            result["replay"] = bench_replay(tmp)
         if "day" in sections:
             result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
             for r in result["day"]:
@@ -526,6 +576,14 @@ def main() -> None:
 
 def print_table(result: dict) -> None:
     print("\n| benchmark | value |\n|---|---|")
+    for r in result.get("replay", []):
+        a, b = r["simulated_vs_calibrated"], r["plain_sumo"]["simulated_vs_calibrated"]
+        print(
+            f"| replay {r['method']} {r['mode']}, simulated vs calibrated median / p95, total "
+            f"ratio; plain sumo | {a['median_s']} / {a['p95_s']} s, "
+            f"{r['simulated_over_calibrated']}; {b['median_s']} / {b['p95_s']} s, "
+            f"{r['plain_sumo_over_calibrated']} ({r['sumo_runs']} runs, {r['wall_s']} s) |"
+        )
     if "match" in result:
         print(f"| points matched per second | {result['match']['points_per_s']:,} |")
     if "route" in result:

@@ -11,10 +11,11 @@ from dataclasses import replace
 from pathlib import Path
 
 from .calibration.config import METHODS, CalibrationConfig
-from .core.clock import POOLS
-from .core.errors import InputError
+from .core.clock import POOLS, format_clock
+from .core.errors import InputError, SumoError
 from .core.files import write_text_atomic
 from .core.trips import TripFilter
+from .fleet.signals import SIGNALS
 from .fleet.simulation import SimulationConfig
 
 EXIT_INPUT = 2
@@ -197,6 +198,39 @@ def _speed_correction(text: str) -> float | None:
     return value
 
 
+def _replay_line(report: dict) -> str:
+    """One line on a tuning's replay check."""
+    first, last = report["rounds"][0], report["rounds"][-1]
+    return (
+        f"replay check, simulated vs calibrated trip times (median / p95): "
+        f"{first['simulated_vs_calibrated']['median_s']:.1f} / "
+        f"{first['simulated_vs_calibrated']['p95_s']:.1f} s at the calibrated speeds, "
+        f"{last['simulated_vs_calibrated']['median_s']:.1f} / "
+        f"{last['simulated_vs_calibrated']['p95_s']:.1f} s tuned "
+        f"({report['sumo_runs']} SUMO runs)"
+    )
+
+
+def _cmd_sumo_config(args: argparse.Namespace) -> None:
+    from .core.clock import parse_clock
+    from .fleet.sumocfg import write_calibrated_config
+
+    begin = parse_clock(args.begin, "--begin") if args.begin is not None else None
+    end = parse_clock(args.end, "--end") if args.end is not None else None
+    if begin is not None and end is not None and not end > begin:
+        raise InputError(f"--end ({args.end}) must be after --begin ({args.begin})")
+    config = replace(_SIM, meso=not args.micro, signals=args.signals, seed=args.seed)
+    report = write_calibrated_config(
+        args.calibration, args.method, args.out, config, begin, end, args.net
+    )
+    check = report["config_check"]["simulated_vs_calibrated"]
+    print(_replay_line(report))
+    print(
+        f"plain sumo on the written config: {check['median_s']:.1f} / {check['p95_s']:.1f} s; "
+        f"run it with  sumo -c {Path(args.out) / 'calibrated.sumocfg'} -r ROUTES.xml"
+    )
+
+
 def _cmd_simulate(args: argparse.Namespace) -> None:
     import numpy as np
 
@@ -205,7 +239,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     from .core.weights import TravelTimes
     from .fleet.requests import build_requests, request_span
     from .fleet.simulation import simulate
-    from .fleet.sweep import corrected_config
+    from .fleet.sweep import tuned_driving
 
     progress = not args.quiet
     begin = parse_clock(args.begin, "--begin") if args.begin is not None else None
@@ -243,35 +277,25 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         end_s=last if end is None else end,
     ).validated()
     tt = tt or TravelTimes.free_flow(net)
-    out = Path(args.out)
+    out, driving = Path(args.out), None
     if correction is None:
-        config, report = corrected_config(net, requests, tt, config)
+        driving, report = tuned_driving(net, requests, tt, config)
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "replay.json", json.dumps(report, indent=2) + "\n")
-        first_round, last_round = report["rounds"][0], report["rounds"][-1]
-        print(
-            "replay check (median abs. error simulated vs calibrated): "
-            f"{first_round['simulated_vs_calibrated']['median_s']:.1f} s uncorrected, "
-            f"{last_round['simulated_vs_calibrated']['median_s']:.1f} s with speed correction "
-            f"{config.speed_correction}"
-        )
-    res = simulate(net, requests, routes, config, tt, out, progress=progress)
+        print(_replay_line(report))
+    res = simulate(net, requests, routes, config, tt, out, progress=progress, driving=driving)
     k = res.kpis
     print(
         f"{k['requests']} requests, {k['served']} served ({k['served_share']:.1%}), "
         f"{k['rejected']} rejected, {k['late_cancelled']} not picked up in time; profit "
         f"{k['profit_usd']:.2f} $; median wait {k['waiting_s']['median']} s; "
-        f"{_clock(config.begin_s)}-{_clock(config.end_s)} simulated in {res.wall_s:.0f} s "
+        f"{format_clock(config.begin_s)}-{format_clock(config.end_s)} simulated in "
+        f"{res.wall_s:.0f} s "
         f"({k['simulated_s'] / max(res.wall_s, 1e-9):.0f}x real time)"
     )
     if not k["complete"]:
         print(f"run incomplete: {k['failure']}", file=sys.stderr)
     print(f"results written to {out}")
-
-
-def _clock(seconds: float) -> str:
-    h, m = divmod(int(seconds) // 60, 60)
-    return f"{h:02d}:{m:02d}"
 
 
 def _add_common(p: argparse.ArgumentParser, pool_help: str) -> None:
@@ -383,10 +407,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--speed-correction",
         default="auto",
-        help="factor on edge speeds, or 'auto': from a replay check of the busiest 30 min",
+        help="factor on every edge speed, or 'auto': each edge's speed tuned per period on "
+        "replays of the recorded trips (replay.json)",
     )
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser(
+        "sumo-config",
+        help="a .sumocfg that drives plain sumo at a calibration's times",
+        formatter_class=_Help,
+        epilog="example:\n  sumo-scaling sumo-config --calibration cal --method asm --micro"
+        " --out cfg\n  sumo -c cfg/calibrated.sumocfg -r routes.xml",
+    )
+    p.add_argument("--calibration", required=True, help="output directory of a calibration")
+    p.add_argument("--method", required=True, help="its method to drive (mfm, ssm, asm, rsm)")
+    p.add_argument("--net", help="the calibration's network, if not where it was calibrated")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--meso", action="store_true", help="mesoscopic SUMO (the default)")
+    mode.add_argument("--micro", action="store_true", help="microscopic SUMO")
+    p.add_argument("--begin", help="HH:MM of the first period to tune (default: the first trip)")
+    p.add_argument("--end", help="HH:MM of the window's end (default: after the last trip)")
+    p.add_argument(
+        "--signals",
+        choices=SIGNALS,
+        default=_SIM.signals,
+        help="micro's signal programs: actuated (the tuned default) or the network's fixed ones",
+    )
+    p.add_argument("--seed", type=int, default=_SIM.seed, help="SUMO's random seed")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_sumo_config)
 
     p = sub.add_parser(
         "run",
@@ -450,6 +501,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         _error(str(exc), bars)
         return EXIT_INPUT
+    except SumoError as exc:
+        _error(str(exc), bars)
+        return 1
     except OSError as exc:
         _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), bars)
         return EXIT_INPUT

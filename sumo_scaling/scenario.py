@@ -74,7 +74,7 @@ class SweepSpec:
     networks: tuple[str, ...]
     config: SimulationConfig
     demand_scale: float = 1.0
-    correct_speeds: bool = True
+    tune_speeds: bool = True
     begin_s: float | None = None
     end_s: float | None = None
 
@@ -292,7 +292,7 @@ def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False)
         spec.fleets,
         networks,
         out / "simulation",
-        correct_speeds=spec.correct_speeds,
+        tune_speeds=spec.tune_speeds,
         progress=progress,
         cluster=sc.config.cluster,
     )

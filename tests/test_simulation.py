@@ -15,7 +15,7 @@ from sumo_scaling.core.network import load_network
 from sumo_scaling.core.weights import TravelTimes, write_weight_file
 from sumo_scaling.fleet.operator import FleetController, OperatorParams
 from sumo_scaling.fleet.rebalancer import PHANTOM
-from sumo_scaling.fleet.replay import replay, replay_table, speed_correction
+from sumo_scaling.fleet.replay import replay, replay_table
 from sumo_scaling.fleet.requests import build_requests
 from sumo_scaling.fleet.simulation import SimulationConfig, simulate
 
@@ -152,19 +152,19 @@ def test_same_seed_same_kpis(setup, tmp_path):
 def test_replay_reproduces_a_uniform_factor(setup, tmp_path):
     net, requests, _ = setup
     tt = _uniform(net, 1.6, tmp_path)
-    trips = replay(net, requests, tt, BEGIN, END, meso=True, speed_correction=1.0)
-    free = replay(net, requests, TravelTimes.free_flow(net), BEGIN, END, meso=True)
+    config = SimulationConfig(fleet=1, begin_s=BEGIN, end_s=END, meso=True)
+    trips = replay(net, requests, tt, config)
+    free = replay(net, requests, TravelTimes.free_flow(net), config)
     table = replay_table(trips)
     assert table["arrived"] == table["trips"] > 50
     # simulated times follow the factor: 1.6 x the free-flow simulation, and close to the
     # calibrated path times
     ratio = trips.simulated_s.sum() / free.simulated_s.sum()
     assert ratio == pytest.approx(1.6, rel=0.1)
-    # meso adds some delay; the replay's speed correction removes it
-    factor, tables = speed_correction(net, requests, tt, BEGIN, END, meso=True)
-    before, after = tables[0]["simulated_vs_calibrated"], tables[-1]["simulated_vs_calibrated"]
-    assert factor > 1.0 and after["median_s"] < before["median_s"]
-    assert after["median_s"] < 0.1 * trips.calibrated_s.median()
+    assert table["simulated_over_calibrated"] == pytest.approx(1.0, abs=0.15)
+    # driving each edge in half its time halves the trips' driving
+    fast = replay(net, requests, tt, config, drive_s=0.5 * tt.traveltime_s[0])
+    assert fast.simulated_s.sum() < 0.6 * trips.simulated_s.sum()
 
 
 def test_controller_takes_the_nearer_vehicle_and_respects_the_deadline(setup):
@@ -319,7 +319,7 @@ def _dispatched_route_ratios(net, tmp_path, meso: bool) -> tuple[list[float], bo
     edges = np.flatnonzero(served & (net.length_m > 40))
     ratios = []
     try:
-        apply_traveltimes(net, periods[0], 1.0)
+        apply_traveltimes(net, periods[0], periods[0])
         for k in range(45):
             tt = periods[k // 15]
             a, b, c = rng.choice(edges, 3)
@@ -330,7 +330,7 @@ def _dispatched_route_ratios(net, tmp_path, meso: bool) -> tuple[list[float], bo
             libsumo.simulationStep()
             libsumo.simulationStep()
             if k % 15 == 0:
-                apply_traveltimes(net, tt, 1.0, f"t{k}")
+                apply_traveltimes(net, tt, tt, f"t{k}")
             res = [r.id for r in libsumo.person.getTaxiReservations(0) if r.persons == (f"p{k}",)]
             libsumo.vehicle.dispatchTaxi(f"t{k}", res * 2)
             route = libsumo.vehicle.getRoute(f"t{k}")

@@ -63,3 +63,9 @@ def parse_clock(text: str | float, what: str = "time") -> float:
     if not sep or not (0 <= h <= 48 and 0 <= m < 60):
         raise InputError(f"{what} must be HH:MM, got {text!r}")
     return float(h * 3600 + m * 60)
+
+
+def format_clock(seconds: float) -> str:
+    """Seconds from midnight as ``HH:MM``."""
+    h, m = divmod(int(seconds) // 60, 60)
+    return f"{h:02d}:{m:02d}"

@@ -16,3 +16,7 @@ def require_file(path: str | os.PathLike, what: str) -> Path:
     if not p.is_file():
         raise InputError(f"{what} not found: {p}")
     return p
+
+
+class SumoError(RuntimeError):
+    """SUMO failed while running; the CLI prints SUMO's message as one line and exits 1."""

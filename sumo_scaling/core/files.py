@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import gzip
+import io
 import os
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pandas as pd
@@ -55,3 +58,19 @@ def write_table_parts(path: str | os.PathLike, parts: Iterable[pd.DataFrame]) ->
                 writer.close()
 
     return write_atomic(path, write)
+
+
+@contextmanager
+def open_text_output(path: Path, compressed: bool) -> Iterator[io.TextIOBase]:
+    """A UTF-8 text file, gzip-compressed without name or time in its header if ``compressed``
+    (the same text gives the same bytes)."""
+    if not compressed:
+        with open(path, "w", encoding="utf-8", newline="\n") as fh:
+            yield fh
+        return
+    with (
+        open(path, "wb") as raw,
+        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
+        io.TextIOWrapper(gz, encoding="utf-8", newline="\n") as fh,
+    ):
+        yield fh

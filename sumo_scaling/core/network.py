@@ -158,6 +158,8 @@ class Network:
         String arrays.
     length_m, speed_mps
         Edge length and speed limit of its first lane (SUMO's free-flow speed).
+    n_lanes
+        Lanes of each edge (their ids are ``{edge_id}_0`` ...).
     passenger
         Whether a passenger car may use the edge.
     shape_start, shape_xy
@@ -174,6 +176,7 @@ class Network:
     edge_type: np.ndarray
     length_m: np.ndarray
     speed_mps: np.ndarray
+    n_lanes: np.ndarray
     passenger: np.ndarray
     shape_start: np.ndarray
     shape_xy: np.ndarray
@@ -322,7 +325,7 @@ def load_network(net_file: str | Path) -> Network:
     """
     net_file = require_file(net_file, "network file")
     opener = gzip.open if net_file.name.endswith(".gz") else open
-    ids, types, lengths, speeds, allowed, shapes = [], [], [], [], [], []
+    ids, types, lengths, speeds, allowed, shapes, lane_counts = [], [], [], [], [], [], []
     lane_ok: dict[tuple[str, int], bool] = {}
     internal_len: dict[str, float] = {}
     internal_time: dict[str, float] = {}
@@ -348,6 +351,7 @@ def load_network(net_file: str | Path) -> Network:
                         types.append(el.get("type", ""))
                         lengths.append(float(lanes[0].get("length")))
                         speeds.append(float(lanes[0].get("speed")))
+                        lane_counts.append(len(lanes))
                         oks = [_allows(ln) for ln in lanes]
                         for ln, ok in zip(lanes, oks):
                             lane_ok[(eid, int(ln.get("index")))] = ok
@@ -416,6 +420,7 @@ def load_network(net_file: str | Path) -> Network:
         edge_type=np.array(types, dtype=object),
         length_m=np.array(lengths),
         speed_mps=speed,
+        n_lanes=np.array(lane_counts, np.int64),
         passenger=np.array(allowed, bool),
         shape_start=offsets.astype(np.int64),
         shape_xy=np.concatenate(shapes),

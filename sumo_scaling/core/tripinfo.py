@@ -7,7 +7,15 @@ from pathlib import Path
 import pandas as pd
 from sumolib import xml as sumoxml
 
-VEHICLE_COLUMNS = ("vehicle", "arrival_s", "duration_s", "driven_m", "customers", "occupied_m")
+VEHICLE_COLUMNS = (
+    "vehicle",
+    "arrival_s",
+    "duration_s",
+    "waiting_s",
+    "driven_m",
+    "customers",
+    "occupied_m",
+)
 RIDE_COLUMNS = (
     "person",
     "request_time_s",
@@ -25,8 +33,9 @@ def empty_tripinfo() -> tuple[pd.DataFrame, pd.DataFrame]:
 
 
 def read_tripinfo(path: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Vehicles (arrival, distance, and as taxis customers and occupied distance) and person
-    rides of a ``--tripinfo-output`` file; unfinished ones have negative times."""
+    """Vehicles (arrival, duration, time standing, distance, and as taxis customers and
+    occupied distance) and person rides of a ``--tripinfo-output`` file; unfinished ones have
+    negative times."""
     vehicles, rides = [], []
     for el in sumoxml.parse(str(path), ["tripinfo", "personinfo"]):
         if el.name == "tripinfo":
@@ -36,6 +45,7 @@ def read_tripinfo(path: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
                     el.id,
                     float(el.arrival),
                     float(el.duration),
+                    float(el.waitingTime),
                     float(el.routeLength),
                     int(taxi.customers) if taxi is not None else 0,
                     float(taxi.occupiedDistance) if taxi is not None else 0.0,

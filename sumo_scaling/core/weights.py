@@ -4,9 +4,7 @@ times per period, read back onto a network as :class:`TravelTimes`."""
 from __future__ import annotations
 
 import gzip
-import io
 import xml.etree.ElementTree as ET
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -14,7 +12,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from .errors import InputError, require_file
-from .files import write_atomic
+from .files import open_text_output, write_atomic
 from .network import Network
 
 
@@ -35,7 +33,7 @@ def write_weight_file(
     quoted = [quoteattr(str(e)) for e in edge_id]
 
     def write(tmp: Path) -> None:
-        with _open_text(tmp, Path(path).name.endswith(".gz")) as fh:
+        with open_text_output(tmp, Path(path).name.endswith(".gz")) as fh:
             fh.write('<?xml version="1.0" encoding="UTF-8"?>\n')
             fh.write(
                 "<!-- travel times by sumo-scaling, for the weight-files option -->\n<meandata>\n"
@@ -55,21 +53,6 @@ def write_weight_file(
             fh.write("</meandata>\n")
 
     return write_atomic(path, write)
-
-
-@contextmanager
-def _open_text(path: Path, compressed: bool):
-    """A UTF-8 text file, gzip-compressed without name or time in its header if ``compressed``."""
-    if not compressed:
-        with open(path, "w", encoding="utf-8", newline="\n") as fh:
-            yield fh
-        return
-    with (
-        open(path, "wb") as raw,
-        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
-        io.TextIOWrapper(gz, encoding="utf-8", newline="\n") as fh,
-    ):
-        yield fh
 
 
 def weight_file_name(method: str) -> str:

@@ -1,118 +1,175 @@
 """Replay check: do SUMO's vehicles really drive at the calibrated travel times?
 
 The recorded trips of one period are driven as ordinary SUMO vehicles on their shortest-distance
-routes, with the period's edge speeds set as in the fleet simulation. Their simulated times are
-compared with the calibrated path times (the same routes, the same edge times) and with the
-recorded durations. Micro adds junction, signal and acceleration delay that the edge times do not
-contain; :func:`speed_correction` finds the factor on edge speeds that removes it on average.
+routes, each edge at the speed that drives it in ``drive_s`` (by default its calibrated time).
+Their simulated times are compared with the calibrated path times (the same routes, the same edge
+times) and with the recorded durations; the time each vehicle spent on each edge of its route
+comes from SUMO's vehroute output with exit times (:class:`Traversals`).
 """
 
 from __future__ import annotations
 
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from sumolib import xml as sumoxml
 
 from ..core.accuracy import error_stats
-from ..core.errors import InputError
+from ..core.clock import format_clock
+from ..core.errors import InputError, SumoError
 from ..core.network import Network
 from ..core.routing import end_fractions, findroute_on_length
 from ..core.tripinfo import read_tripinfo
 from ..core.weights import TravelTimes
 from .simulation import SimulationConfig
-from .sumo import apply_traveltimes, start_sumo
+from .sumo import set_edge_speeds, start_sumo, sumo_message
 
 DRAIN_S = 3600.0
 
 
-def _path_time_s(network: Network, route, pos_m: float, arrival_m: float, tt) -> float:
-    idx = network.index(route)
-    frac = np.ones(len(idx))
-    length = network.length_m[idx]
-    frac[0], frac[-1] = end_fractions(length[0], length[-1], pos_m, arrival_m, len(idx) == 1)
-    return float(np.sum(np.clip(frac, 0, 1) * tt[idx]))
+@dataclass(frozen=True)
+class Traversals:
+    """Every passage of a vehicle over an inner edge of its route (not its first or last):
+    the edge, the edge before it and the seconds from leaving that one to leaving this one."""
+
+    edge: np.ndarray
+    previous: np.ndarray
+    duration_s: np.ndarray
+
+    @classmethod
+    def empty(cls) -> Traversals:
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+
+
+def read_traversals(vehroutes: str | Path, network: Network) -> Traversals:
+    """The inner-edge passages of a ``--vehroute-output`` file written with exit times."""
+    edges, previous, durations = [], [], []
+    for veh in sumoxml.parse(str(vehroutes), "vehicle"):
+        route = veh.route[0]
+        if route.exitTimes is None:
+            continue
+        idx = network.index(route.edges.split())
+        if len(idx) < 3:
+            continue
+        exits = np.array(route.exitTimes.split(), float)
+        edges.append(idx[1:-1])
+        previous.append(idx[:-2])
+        durations.append(np.diff(exits)[:-1])
+    if not edges:
+        return Traversals.empty()
+    return Traversals(*(np.concatenate(x) for x in (edges, previous, durations)))
+
+
+def path_times_s(network: Network, routes, pos_m, arrival_m, edge_s: np.ndarray) -> np.ndarray:
+    """Time of each route on ``edge_s``, its first and last edge counted by the share driven."""
+    out = np.full(len(routes), np.nan)
+    for i, route in enumerate(routes):
+        if not route:
+            continue
+        idx = network.index(route)
+        frac = np.ones(len(idx))
+        length = network.length_m[idx]
+        frac[0], frac[-1] = end_fractions(
+            length[0], length[-1], pos_m[i], arrival_m[i], len(idx) == 1
+        )
+        out[i] = float(np.sum(np.clip(frac, 0, 1) * edge_s[idx]))
+    return out
 
 
 def replay(
     network: Network,
     requests: pd.DataFrame,
     traveltimes: TravelTimes,
-    begin_s: float,
-    end_s: float,
-    meso: bool = False,
-    speed_correction: float = 1.0,
-    seed: int = 0,
+    config: SimulationConfig,
+    drive_s: np.ndarray | None = None,
     routes: list[tuple[str, ...]] | None = None,
 ) -> pd.DataFrame:
-    """Drive the requests of ``[begin_s, end_s)`` as plain vehicles; one row per trip.
+    """Drive the requests of ``[config.begin_s, config.end_s)`` as plain vehicles in SUMO's mode
+    of ``config``; one row per trip.
 
     Columns: ``request_id``, ``recorded_s``, ``calibrated_s`` (route time on the period's edge
-    times), ``simulated_s`` (SUMO's tripinfo duration, NaN if it did not arrive). The routes
-    (found with findRoute unless given) are kept in ``attrs["routes"]`` for another replay of
-    the same trips.
+    times), ``simulated_s`` (SUMO's tripinfo duration, NaN if it did not arrive) and
+    ``waiting_s`` (its time standing: signals, yielding, queues). Each edge is driven at the
+    speed that takes ``drive_s`` (default: the calibrated times). The routes (found with
+    findRoute unless given) are kept in ``attrs["routes"]`` for another replay of the same trips,
+    the edge passages in ``attrs["traversals"]``.
     """
     import libsumo
 
+    begin_s, end_s = config.begin_s, config.end_s
     sel = requests[(requests.request_time_s >= begin_s) & (requests.request_time_s < end_s)]
     sel = sel[sel.origin != sel.destination].reset_index(drop=True)
     if sel.empty:
-        raise InputError(f"no trips to replay between {begin_s} s and {end_s} s")
-    config = SimulationConfig(fleet=1, begin_s=begin_s, end_s=end_s, meso=meso, seed=seed)
+        raise InputError(
+            f"no trips to replay between {format_clock(begin_s)} and {format_clock(end_s)}"
+        )
+    window = f"{format_clock(begin_s)}-{format_clock(end_s)}"
     tt = traveltimes.at(begin_s, network)
+    pos = sel.origin_pos_m.to_numpy(float)
+    arrival = sel.destination_pos_m.to_numpy(float)
     with tempfile.TemporaryDirectory(prefix="sumo-scaling-replay-") as tmp:
         work = Path(tmp)
-        tripinfo = work / "tripinfo.xml"
-        start_sumo(network, work, config, tripinfo)
+        tripinfo, vehroutes = work / "tripinfo.xml", work / "vehroutes.xml"
+        extra = ["--vehroute-output", str(vehroutes), "--vehroute-output.exit-times"]
         try:
+            start_sumo(network, work, config, tripinfo, extra_args=extra)
             if routes is None:
                 ids = network.edge_id
                 pairs = [(ids[o], ids[d]) for o, d in zip(sel.origin, sel.destination)]
                 found = findroute_on_length(pairs, ids, network.length_m)
                 routes = [tuple(edges) for edges, _ in found]
-            apply_traveltimes(network, tt, speed_correction)
-            calibrated = np.full(len(sel), np.nan)
+            set_edge_speeds(network, network.length_m / (tt if drive_s is None else drive_s))
             for i, route in enumerate(routes):
                 if not route:
                     continue
                 rid = f"replay:{sel.request_id.iat[i]}"
-                po, pd_ = float(sel.origin_pos_m.iat[i]), float(sel.destination_pos_m.iat[i])
-                calibrated[i] = _path_time_s(network, route, po, pd_, tt)
                 libsumo.route.add(f"route:{rid}", list(route))
                 libsumo.vehicle.add(
                     rid,
                     f"route:{rid}",
                     typeID="replay",
                     depart=f"{sel.request_time_s.iat[i]:.0f}",
-                    departPos=f"{po:.2f}",
-                    arrivalPos=f"{pd_:.2f}",
+                    departPos=f"{pos[i]:.2f}",
+                    arrivalPos=f"{arrival[i]:.2f}",
                     departSpeed="0",
                 )
             t = begin_s
             while libsumo.simulation.getMinExpectedNumber() > 0 and t < end_s + DRAIN_S:
                 t += 10.0
                 libsumo.simulationStep(t)
+        except (libsumo.TraCIException, libsumo.FatalTraCIError) as exc:
+            raise SumoError(f"SUMO failed replaying {window}: {sumo_message(work, exc)}") from None
         finally:
             libsumo.close()
         vehicles, _ = read_tripinfo(tripinfo)
         arrived = vehicles[vehicles.arrival_s >= 0]
-        simulated = dict(zip(arrived.vehicle.str.removeprefix("replay:"), arrived.duration_s))
+        rid = arrived.vehicle.str.removeprefix("replay:")
+        simulated, waiting = dict(zip(rid, arrived.duration_s)), dict(zip(rid, arrived.waiting_s))
+        traversals = read_traversals(vehroutes, network)
     trips = pd.DataFrame(
         {
             "request_id": sel.request_id,
+            "request_time_s": sel.request_time_s.to_numpy(float),
+            "origin_pos_m": pos,
+            "destination_pos_m": arrival,
+            "route": [" ".join(r) for r in routes],
             "recorded_s": sel.recorded_duration_s.to_numpy(),
-            "calibrated_s": calibrated,
+            "calibrated_s": path_times_s(network, routes, pos, arrival, tt),
             "simulated_s": sel.request_id.map(simulated).to_numpy(float),
+            "waiting_s": sel.request_id.map(waiting).to_numpy(float),
         }
     )
     trips.attrs["routes"] = routes
+    trips.attrs["traversals"] = traversals
     return trips
 
 
 def replay_table(trips: pd.DataFrame) -> dict:
     """Median and 95 % absolute error (s) between simulated, calibrated and recorded times."""
-    ok = trips.dropna()
+    ok = trips.dropna(subset=["simulated_s", "calibrated_s"])
     pairs = {
         "simulated_vs_calibrated": (ok.simulated_s, ok.calibrated_s),
         "calibrated_vs_recorded": (ok.calibrated_s, ok.recorded_s),
@@ -125,31 +182,8 @@ def replay_table(trips: pd.DataFrame) -> dict:
     out["simulated_over_calibrated"] = (
         round(float(ok.simulated_s.sum() / ok.calibrated_s.sum()), 4) if len(ok) else None
     )
+    if "waiting_s" in ok:
+        out["waiting_share"] = (
+            round(float(ok.waiting_s.sum() / ok.simulated_s.sum()), 4) if len(ok) else None
+        )
     return out
-
-
-def speed_correction(
-    network: Network,
-    requests: pd.DataFrame,
-    traveltimes: TravelTimes,
-    begin_s: float,
-    end_s: float,
-    meso: bool = False,
-    rounds: int = 2,
-) -> tuple[float, list[dict]]:
-    """Factor on edge speeds that makes replayed trips take their calibrated time in total.
-
-    Returns the factor and the replay table of every round (the first uncorrected).
-    """
-    factor, tables, routes = 1.0, [], None
-    for _ in range(rounds + 1):
-        trips = replay(network, requests, traveltimes, begin_s, end_s, meso, factor, routes=routes)
-        routes = trips.attrs["routes"]
-        table = replay_table(trips)
-        table["speed_correction"] = round(factor, 4)
-        tables.append(table)
-        ratio = table["simulated_over_calibrated"]
-        if ratio is None or abs(ratio - 1.0) < 0.01:
-            break
-        factor *= ratio
-    return factor, tables

@@ -82,3 +82,28 @@ def request_span(requests: pd.DataFrame, drain_s: float) -> tuple[float, float]:
     """The whole minutes from the first request to ``drain_s`` after the last."""
     t = requests.request_time_s.to_numpy()
     return float(np.floor(t.min() / 60) * 60), float(np.ceil((t.max() + drain_s) / 60) * 60)
+
+
+def requests_from_calibration(
+    trips: pd.DataFrame, network: Network, period_s: float
+) -> pd.DataFrame:
+    """The requests of a calibration's ``trips.parquet`` (placed, with their period), timed on
+    the clock of its weight files: the period's begin plus the pickup's time into the period."""
+    pickup = trips.pickup_time.to_numpy().astype("datetime64[s]")
+    second = (pickup - pickup.astype("datetime64[D]")).astype(np.int64)
+    begin = trips.period_begin_s.to_numpy(float)
+    order = np.argsort(begin + np.mod(second - begin, period_s), kind="stable")
+    trips = trips.iloc[order]
+    begin = begin[order]
+    return pd.DataFrame(
+        {
+            "request_id": [f"r{i}" for i in range(len(trips))],
+            "request_time_s": begin + np.mod(second[order] - begin, period_s),
+            "origin": network.index(trips.origin_edge),
+            "origin_pos_m": trips.origin_pos_m.to_numpy(float),
+            "destination": network.index(trips.destination_edge),
+            "destination_pos_m": trips.destination_pos_m.to_numpy(float),
+            "distance_m": trips.network_distance_m.to_numpy(float),
+            "recorded_duration_s": trips.duration_s.to_numpy(float),
+        }
+    ).reset_index(drop=True)

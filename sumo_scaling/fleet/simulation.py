@@ -30,6 +30,7 @@ from .kpis import SimulationResult, kpi_dict, request_table, vehicle_table, writ
 from .ledger import FleetState, RequestLedger
 from .operator import FleetController, OperatorParams
 from .rebalancer import Rebalancer
+from .signals import validate_signals
 from .sumo import (
     ErrorLog,
     SumoTaxis,
@@ -44,10 +45,14 @@ from .sumo import (
 class SimulationConfig:
     """Parameters of one fleet simulation (times in seconds from midnight of the simulated day).
 
-    ``meso``: SUMO's mesoscopic model (micro otherwise); ``cell_m``: side of the rebalancing
-    regions, unless ``zones`` names a GeoJSON of them; ``speed_correction``: factor on every
-    edge speed; ``max_open_per_vehicle``: requests a taxi may hold (one deferred while busy);
-    ``drain_s``: time after the last request of a run whose end is not given.
+    ``meso``: SUMO's mesoscopic model (micro otherwise), with segments of ``meso_segment_m``
+    (short, so that vehicles depart and arrive where they should); ``cell_m``: side of the
+    rebalancing regions, unless ``zones`` names a GeoJSON of them; ``signals``: the signal
+    programs of micro (:mod:`.signals`); ``driver_sigma``: Krauss's driver imperfection (0: no
+    random slowing, which the calibrated times do not hold either); ``speed_correction``: factor
+    on every edge speed where no tuned driving times are given; ``max_open_per_vehicle``:
+    requests a taxi may hold (one deferred while busy); ``drain_s``: time after the last request
+    of a run whose end is not given.
     """
 
     fleet: int = 100
@@ -55,6 +60,9 @@ class SimulationConfig:
     end_s: float = float(DAY_S)
     seed: int = 0
     meso: bool = True
+    meso_segment_m: float = 10.0
+    signals: str = "actuated"
+    driver_sigma: float = 0.0
     operator: OperatorParams = OperatorParams()
     cell_m: float = 1000.0
     zones: str = ""
@@ -72,8 +80,11 @@ class SimulationConfig:
         op = self.operator
         if not (op.batch_s >= 1 and op.max_wait_s > 0 and op.rebalance_s > 0):
             raise InputError("batch_s must be at least 1 s, max_wait_s and rebalance_s positive")
-        if not (self.speed_correction > 0 and self.cell_m > 0):
-            raise InputError("speed_correction and cell_m must be positive")
+        if not (self.speed_correction > 0 and self.cell_m > 0 and self.meso_segment_m > 0):
+            raise InputError("speed_correction, cell_m and meso_segment_m must be positive")
+        validate_signals(self.signals)
+        if not 0 <= self.driver_sigma <= 1:
+            raise InputError(f"driver_sigma must be between 0 and 1, got {self.driver_sigma}")
         if self.max_open_per_vehicle < 1:
             raise InputError("max_open_per_vehicle must be at least 1")
         if not self.drain_s >= 0:
@@ -91,6 +102,7 @@ def simulate(
     traveltimes: TravelTimes | None = None,
     out_dir: str | Path | None = None,
     progress: bool = False,
+    driving: TravelTimes | None = None,
 ) -> SimulationResult:
     """Run the fleet on the requests and compute its KPIs.
 
@@ -104,6 +116,9 @@ def simulate(
         Fleet size, simulated time, operator and SUMO mode.
     traveltimes
         Edge travel times per period (a weight file); ``None``: free flow.
+    driving
+        Seconds to drive each edge in per period (from :func:`.tuning.tune_window`); in periods
+        it does not cover, edges are driven at ``traveltimes`` over the speed correction.
     out_dir
         Where to write ``kpis.json``, ``requests.parquet``, ``vehicles.parquet``, ``timing.json``
         and SUMO's ``tripinfo.xml``; a temporary directory if not given.
@@ -141,7 +156,9 @@ def simulate(
         with progress_bar(
             progress, f"simulate {traveltimes.name}", " s", int(config.end_s - config.begin_s)
         ) as bar:
-            sim_end = _drive(network, config, traveltimes, ctl, sumo, dispatcher, rebalancer, bar)
+            sim_end = _drive(
+                network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalancer, bar
+            )
     except KeyboardInterrupt:
         outcome, sim_end = (
             {"complete": False, "failure": "interrupted"},
@@ -180,16 +197,26 @@ def simulate(
     return result
 
 
-def _drive(network, config, traveltimes, ctl, sumo, dispatcher, rebalancer, bar) -> float:
+def _drive_s(
+    t: float, tt: np.ndarray, driving: TravelTimes | None, speed_correction: float
+) -> np.ndarray:
+    """The seconds each edge is driven in at ``t``, where its routing time is ``tt``."""
+    i = -1 if driving is None else driving.interval(t)
+    return tt / speed_correction if i < 0 else driving.traveltime_s[i]
+
+
+def _drive(network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalancer, bar) -> float:
     """The main loop: SUMO steps of 1 s, the operator's batches and rebalancing; returns the
     time reached."""
     import libsumo
 
     begin, end, batch_s = config.begin_s, config.end_s, config.operator.batch_s
     changes = set(traveltimes.changes(begin, end))
+    if driving is not None:
+        changes |= set(driving.changes(begin, end))
     tt = traveltimes.at(begin, network)
     ctl.set_traveltimes(tt)
-    apply_traveltimes(network, tt, config.speed_correction)
+    apply_traveltimes(network, tt, _drive_s(begin, tt, driving, config.speed_correction))
     new = dispatcher.ledger.release(begin + batch_s, sumo, ctl.served_edge, config.meso)
     next_batch, next_rebalance = begin + batch_s, begin + config.operator.rebalance_s
     t = begin
@@ -202,7 +229,8 @@ def _drive(network, config, traveltimes, ctl, sumo, dispatcher, rebalancer, bar)
             tt = traveltimes.at(t, network)
             ctl.set_traveltimes(tt)
             router = sumo.router_vehicle(dispatcher.fleet.ids)
-            apply_traveltimes(network, tt, config.speed_correction, router)
+            drive_s = _drive_s(t, tt, driving, config.speed_correction)
+            apply_traveltimes(network, tt, drive_s, router)
         rebalancer.dispatch()
         dispatcher.check_deadlines(t)
         if rebalancer.active:

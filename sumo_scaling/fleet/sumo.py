@@ -3,6 +3,7 @@ dispatch, each period's edge times, the landmark table, and the calls the operat
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -12,21 +13,23 @@ from ..core.errors import InputError
 from ..core.files import write_text_atomic
 from ..core.network import Network, sumo_binary
 from .operator import FleetController
+from .signals import write_signals
 
 if TYPE_CHECKING:
     from .simulation import SimulationConfig
 
 
 def _vtype_file(path: Path, config: SimulationConfig) -> Path:
+    sigma = f'sigma="{config.driver_sigma:g}"'
     path.write_text(
         "<additional>\n"
-        '    <vType id="taxi" vClass="passenger" personCapacity="1" speedDev="0">\n'
+        f'    <vType id="taxi" vClass="passenger" personCapacity="1" speedDev="0" {sigma}>\n'
         '        <param key="has.taxi.device" value="true"/>\n'
         '        <param key="has.rerouting.device" value="true"/>\n'
         f'        <param key="device.taxi.pickUpDuration" value="{config.pickup_duration_s}"/>\n'
         f'        <param key="device.taxi.dropOffDuration" value="{config.dropoff_duration_s}"/>\n'
         "    </vType>\n"
-        '    <vType id="replay" vClass="passenger" speedDev="0"/>\n'
+        f'    <vType id="replay" vClass="passenger" speedDev="0" {sigma}/>\n'
         "</additional>\n"
     )
     return path
@@ -38,20 +41,26 @@ def start_sumo(
     config: SimulationConfig,
     tripinfo: Path,
     landmarks: Path | None = None,
+    extra_args: Sequence[str] = (),
 ) -> None:
     """Start libsumo headless with the taxi device under TraCI dispatch.
 
     With ``landmarks`` (from :func:`write_landmarks`), taxis route with SUMO's landmark A*
-    (ALT), which SUMO loads when it inserts the first taxi.
+    (ALT), which SUMO loads when it inserts the first taxi. In micro the signals run the
+    programs of ``config.signals``. ``extra_args`` are added to SUMO's command line.
     """
     import libsumo
 
+    additional = [_vtype_file(work / "types.add.xml", config)]
+    if not config.meso:
+        signals = write_signals(work / "signals.add.xml", network, config.signals)
+        additional += [signals] if signals is not None else []
     args = [
         sumo_binary("sumo"),
         "-n",
         str(network.path),
         "-a",
-        str(_vtype_file(work / "types.add.xml", config)),
+        ",".join(map(str, additional)),
         "--begin",
         f"{config.begin_s:.0f}",
         "--seed",
@@ -79,10 +88,10 @@ def start_sumo(
         "--duration-log.disable",
     ]
     if config.meso:
-        args.append("--mesosim")
+        args += ["--mesosim", "--meso-edgelength", f"{config.meso_segment_m:g}"]
     if landmarks is not None:
         args += ["--astar.landmark-distances", str(landmarks)]
-    libsumo.start(args)
+    libsumo.start([*args, *extra_args])
 
 
 def write_landmarks(
@@ -119,25 +128,41 @@ def write_landmarks(
     return write_text_atomic(path, "".join(lines))
 
 
+def sumo_message(work: Path, exc: Exception) -> str:
+    """SUMO's first error in the run's log under ``work``, else the exception's text."""
+    log = work / "sumo-messages.log"
+    lines = log.read_text(errors="replace").splitlines() if log.is_file() else []
+    first = next((ln.strip() for ln in lines if ln.strip()), "")
+    return first or str(exc).strip() or type(exc).__name__
+
+
+def set_edge_speeds(network: Network, speed_mps: np.ndarray) -> None:
+    """The speed every edge's lanes are driven at."""
+    import libsumo
+
+    for e, v in zip(network.edge_id, speed_mps.tolist()):
+        libsumo.edge.setMaxSpeed(e, v)
+
+
 def apply_traveltimes(
     network: Network,
     traveltime_s: np.ndarray,
-    speed_correction: float,
+    drive_s: np.ndarray,
     router_vehicle: str | None = None,
 ) -> None:
-    """Routing times and driving speeds of every edge for the current period.
+    """Routing times (``traveltime_s``) of every edge for the current period, and the speeds
+    that drive each edge in ``drive_s``.
 
     Taxis route with SUMO's rerouting engine, which keeps its own edge times: with
     ``router_vehicle`` (any vehicle with a rerouting device) they are set too.
     """
     import libsumo
 
-    speed = network.length_m / traveltime_s * speed_correction
-    for e, tt, v in zip(network.edge_id, traveltime_s.tolist(), speed.tolist()):
+    for e, tt in zip(network.edge_id, traveltime_s.tolist()):
         libsumo.edge.adaptTraveltime(e, tt)
-        libsumo.edge.setMaxSpeed(e, v)
         if router_vehicle is not None:
             libsumo.vehicle.setParameter(router_vehicle, f"device.rerouting.edge:{e}", str(tt))
+    set_edge_speeds(network, network.length_m / drive_s)
 
 
 def taxi_ids(fleet: int) -> list[str]:

@@ -18,45 +18,31 @@ from ..core.files import write_atomic, write_table, write_text_atomic
 from ..core.network import Network
 from ..core.weights import TravelTimes
 from .plots import plot_fleet_sweep
-from .replay import speed_correction
 from .simulation import SimulationConfig, simulate
-
-REPLAY_WINDOW_S = 1800.0
-
-
-def busiest_window(requests: pd.DataFrame, begin_s: float, end_s: float) -> tuple[float, float]:
-    """The ``REPLAY_WINDOW_S`` window of ``[begin_s, end_s)`` with the most requests."""
-    t = requests.request_time_s.to_numpy()
-    starts = [b for b in range(int(begin_s), int(end_s), int(REPLAY_WINDOW_S))] or [begin_s]
-    best = max(starts, key=lambda b: int(((t >= b) & (t < b + REPLAY_WINDOW_S)).sum()))
-    return float(best), float(min(best + REPLAY_WINDOW_S, end_s))
+from .tuning import TuningOptions, tune_window
 
 
-def corrected_config(
+def tuned_driving(
     network: Network,
     requests: pd.DataFrame,
     traveltimes: TravelTimes,
     config: SimulationConfig,
-) -> tuple[SimulationConfig, dict]:
-    """The config with the speed correction of a replay check on the busiest window."""
-    lo, hi = busiest_window(requests, config.begin_s, config.end_s)
-    factor, tables = speed_correction(network, requests, traveltimes, lo, hi, config.meso)
-    report = {
-        "network": traveltimes.name,
-        "mode": "meso" if config.meso else "micro",
-        "window_s": [lo, hi],
-        "rounds": tables,
-        "speed_correction": round(factor, 4),
-    }
-    return replace(config, speed_correction=round(factor, 4)), report
+    options: TuningOptions = TuningOptions(),
+) -> tuple[TravelTimes, dict]:
+    """Drive times tuned with SUMO in the loop on the requests of the simulated window
+    (:func:`.tuning.tune_window`), and the tuning's report."""
+    tuning = tune_window(network, requests, traveltimes, config, options)
+    return tuning.driving, tuning.report()
 
 
 @dataclass(frozen=True)
 class SweepRun:
-    """One run of a sweep: a network's edge times and the config (fleet size, correction)."""
+    """One run of a sweep: a network's edge times, the config (fleet size, ...) and, if tuned,
+    the times its edges are driven in."""
 
     traveltimes: TravelTimes
     config: SimulationConfig
+    driving: TravelTimes | None = None
 
     @property
     def name(self) -> str:
@@ -81,10 +67,10 @@ class SweepInputs:
         return dataclasses.replace(self.network, path=path)
 
 
-def _correct(tt: TravelTimes, base: SimulationConfig, inputs: SweepInputs) -> tuple:
+def _tune(tt: TravelTimes, base: SimulationConfig, inputs: SweepInputs) -> tuple:
     with tempfile.TemporaryDirectory(prefix="sumo-scaling-net-") as work:
         net = inputs.local_network(Path(work))
-        return corrected_config(net, inputs.requests, tt, base)
+        return tuned_driving(net, inputs.requests, tt, base)
 
 
 def _simulate_files(run: SweepRun, inputs: SweepInputs) -> tuple[dict, dict[str, bytes]]:
@@ -93,7 +79,15 @@ def _simulate_files(run: SweepRun, inputs: SweepInputs) -> tuple[dict, dict[str,
     with tempfile.TemporaryDirectory(prefix="sumo-scaling-run-") as work:
         net = inputs.local_network(Path(work))
         out = Path(work) / "out"
-        res = simulate(net, inputs.requests, inputs.route_matrix, run.config, run.traveltimes, out)
+        res = simulate(
+            net,
+            inputs.requests,
+            inputs.route_matrix,
+            run.config,
+            run.traveltimes,
+            out,
+            driving=run.driving,
+        )
         return res.kpis, {path.name: path.read_bytes() for path in res.written.values()}
 
 
@@ -105,32 +99,34 @@ def run_sweep(
     fleets: Sequence[int],
     traveltimes: Sequence[TravelTimes],
     out_dir: str | Path,
-    correct_speeds: bool = True,
+    tune_speeds: bool = True,
     progress: bool = False,
     cluster: str = "",
 ) -> pd.DataFrame:
     """Simulate every fleet size on every network; writes ``sweep.csv``, ``sweep.parquet``,
     ``fleet_sweep.png``, ``replay.json`` and one directory of results per run.
 
-    With ``cluster`` (see :func:`sumo_scaling.core.cluster.connect`) the speed corrections and
-    then the runs are Dask tasks, one SUMO process each (workers need ``--nthreads 1``: libsumo
-    runs one simulation per process); their files come back to ``out_dir``.
+    With ``tune_speeds`` each network's driving speeds are tuned first (:func:`tuned_driving`;
+    otherwise edges are driven at their times over ``base.speed_correction``). With ``cluster``
+    (see :func:`sumo_scaling.core.cluster.connect`) the tunings and then the runs are Dask
+    tasks, one SUMO process each (workers need ``--nthreads 1``: libsumo runs one simulation per
+    process); their files come back to ``out_dir``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    replays, configs = [], {tt.name: base for tt in traveltimes}
+    replays, driving = [], {tt.name: None for tt in traveltimes}
     with ExitStack() as stack:
         client = stack.enter_context(connect(cluster)) if cluster else None
         inputs = SweepInputs(network, requests, route_matrix)
         if client is not None:
             inputs = replace(inputs, network_file=Path(network.path).read_bytes())
-        if correct_speeds:
-            corrected = _each(client, _correct, list(traveltimes), {"base": base, "inputs": inputs})
-            for tt, (config, report) in zip(traveltimes, corrected):
-                configs[tt.name] = config
+        if tune_speeds:
+            tuned = _each(client, _tune, list(traveltimes), {"base": base, "inputs": inputs})
+            for tt, (drive, report) in zip(traveltimes, tuned):
+                driving[tt.name] = drive
                 replays.append(report)
         runs = [
-            SweepRun(tt, replace(configs[tt.name], fleet=int(fleet)))
+            SweepRun(tt, replace(base, fleet=int(fleet)), driving[tt.name])
             for tt in traveltimes
             for fleet in fleets
         ]
@@ -144,6 +140,7 @@ def run_sweep(
                     r.traveltimes,
                     out / r.name,
                     progress=progress,
+                    driving=r.driving,
                 ).kpis
                 for r in runs
             ]
@@ -192,7 +189,7 @@ def _row(run: SweepRun, k: dict) -> dict:
         "km_occupied": k["km"]["occupied"],
         "km_repositioning": k["km"]["repositioning"],
         "utilisation": k["utilisation"],
-        "speed_correction": run.config.speed_correction,
+        "driving": "tuned" if run.driving is not None else f"x{run.config.speed_correction:g}",
         "teleports": k["teleports"],
         "libsumo_errors": k["libsumo_errors"],
     }
