@@ -28,22 +28,13 @@ from .tuning import TuningOptions, tune_window
 
 
 def write_speed_signs(
-    path: str | Path,
-    network: Network,
-    begin_s: np.ndarray,
-    end_s: np.ndarray,
-    drive_s: np.ndarray,
+    path: str | Path, network: Network, begin_s: np.ndarray, drive_s: np.ndarray
 ) -> Path:
-    """One variable speed sign over every edge's lanes: at each period's begin the speed that
-    drives the edge in its ``drive_s`` (periods x edges), at the end of a period that no other
-    follows the network's own speed."""
-    begin_s, end_s = np.asarray(begin_s, float), np.asarray(end_s, float)
-    speed = network.length_m[None, :] / drive_s
-    gaps = [e for e in end_s if not np.any(np.isclose(begin_s, e))]
-    times = np.concatenate([begin_s, gaps])
-    rows = np.concatenate([speed, np.repeat(network.speed_mps[None, :], len(gaps), axis=0)])
-    order = np.argsort(times, kind="stable")
-    times, rows = times[order], rows[order]
+    """One variable speed sign over every edge's lanes: from each period's begin the speed that
+    drives the edge in its ``drive_s`` (periods x edges), held until the next period begins (as
+    the tuning's replays hold it while their trips finish)."""
+    order = np.argsort(np.asarray(begin_s, float), kind="stable")
+    times, rows = np.asarray(begin_s, float)[order], network.length_m[None, :] / drive_s[order]
 
     def write(tmp: Path) -> None:
         with open_text_output(tmp, Path(path).name.endswith(".gz")) as fh:
@@ -223,11 +214,7 @@ def write_calibrated_config(
     additional = [
         write_vtypes(out / "vtypes.add.xml", config),
         write_speed_signs(
-            out / "speeds.add.xml.gz",
-            network,
-            driving.begin_s,
-            driving.end_s,
-            driving.traveltime_s,
+            out / "speeds.add.xml.gz", network, driving.begin_s, driving.traveltime_s
         ),
     ]
     if not config.meso:
