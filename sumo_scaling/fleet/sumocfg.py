@@ -24,7 +24,7 @@ from .replay import replay_table
 from .requests import requests_from_calibration
 from .signals import write_signals
 from .simulation import SimulationConfig
-from .tuning import TuningOptions, tune_window
+from .tuning import SpeedTuning, TuningOptions, tune_window
 
 
 def write_speed_signs(
@@ -184,6 +184,32 @@ def calibration_inputs(
     return network, TravelTimes.from_weight_file(weights, network, method), requests, weights
 
 
+def _write_config_files(
+    out: Path, network: Network, tuning: SpeedTuning, config: SimulationConfig, weights: Path
+) -> list[Path]:
+    """The .sumocfg and what it loads, in ``out``; the config first."""
+    driving = tuning.driving
+    additional = [
+        write_vtypes(out / "vtypes.add.xml", config),
+        write_speed_signs(
+            out / "speeds.add.xml.gz", network, driving.begin_s, driving.traveltime_s
+        ),
+    ]
+    if not config.meso:
+        signals = write_signals(out / "signals.add.xml", network, config.signals)
+        additional += [signals] if signals is not None else []
+    weight_copy = write_atomic(out / weights.name, lambda t: t.write_bytes(weights.read_bytes()))
+    sumocfg = write_sumocfg(
+        out / "calibrated.sumocfg",
+        network,
+        additional,
+        weight_copy,
+        config.meso,
+        config.meso_segment_m,
+    )
+    return [sumocfg, *additional, weight_copy]
+
+
 def write_calibrated_config(
     calibration_dir: str | Path,
     method: str,
@@ -208,31 +234,19 @@ def write_calibrated_config(
     end = float(t.max()) + 1.0 if end_s is None else end_s
     window = replace(config, fleet=1, begin_s=begin, end_s=end).validated()
     tuning = tune_window(network, requests, traveltimes, window, options)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    driving = tuning.driving
-    additional = [
-        write_vtypes(out / "vtypes.add.xml", config),
-        write_speed_signs(
-            out / "speeds.add.xml.gz", network, driving.begin_s, driving.traveltime_s
-        ),
-    ]
-    if not config.meso:
-        signals = write_signals(out / "signals.add.xml", network, config.signals)
-        additional += [signals] if signals is not None else []
-    weight_copy = out / weights.name
-    write_atomic(weight_copy, lambda tmp: tmp.write_bytes(weights.read_bytes()))
-    sumocfg = write_sumocfg(
-        out / "calibrated.sumocfg",
-        network,
-        additional,
-        weight_copy,
-        config.meso,
-        config.meso_segment_m,
-    )
-    report = tuning.report()
-    kept = pd.concat([p.kept for p in tuning.periods], ignore_index=True)
-    report["config_check"] = replay_table(check_config(sumocfg, network, kept, config.seed))
-    report["files"] = [p.name for p in [sumocfg, *additional, weight_copy]]
-    write_text_atomic(out / "replay.json", json.dumps(report, indent=2) + "\n")
+    out = Path(out_dir).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # written beside OUT and checked there (the same relative paths), then moved in
+    with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent) as tmp:
+        staged = Path(tmp)
+        files = _write_config_files(staged, network, tuning, config, weights)
+        report = tuning.report()
+        kept = pd.concat([p.kept for p in tuning.periods], ignore_index=True)
+        checked = check_config(staged / "calibrated.sumocfg", network, kept, config.seed)
+        report["config_check"] = replay_table(checked)
+        report["files"] = [f.name for f in files]
+        files.append(write_text_atomic(staged / "replay.json", json.dumps(report, indent=2) + "\n"))
+        out.mkdir(exist_ok=True)
+        for f in files:
+            os.replace(f, out / f.name)
     return report
