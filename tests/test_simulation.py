@@ -133,13 +133,20 @@ def test_run_from_midnight_serves_like_the_same_run_later(setup, tmp_path):
 
 def test_slower_network_serves_fewer_requests(setup, tmp_path):
     net = setup[0]
-    # a fleet that is not saturated on free flow, so that waiting times reflect driving times
-    free = _run(setup, tmp_path, "free", meso=True, fleet=60).kpis
+    # a fleet that is not saturated on free flow, so that served requests reflect driving times
+    free = _run(setup, tmp_path, "free", meso=True, fleet=60)
     slow = _run(
         setup, tmp_path, "slow", meso=True, fleet=60, traveltimes=_uniform(net, 2.5, tmp_path)
-    ).kpis
-    assert slow["served"] < free["served"]
-    assert slow["waiting_s"]["median"] > free["waiting_s"]["median"]
+    )
+    assert slow.kpis["served"] < free.kpis["served"]
+    # and the taxis drive the slower times: seconds per metre with the customer aboard
+
+    def pace(res):
+        r = res.requests.dropna(subset=["pickup_s", "dropoff_s", "ride_m"])
+        r = r[r.ride_m > 200]
+        return float(np.median((r.dropoff_s - r.pickup_s) / r.ride_m))
+
+    assert pace(slow) > 2.0 * pace(free)
 
 
 def test_same_seed_same_kpis(setup, tmp_path):
