@@ -35,7 +35,7 @@ class _Help(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if action.default is None or action.default is False or "default" in text:
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in text:
             return text
         return f"{text} (default: %(default)s)"
 
@@ -211,14 +211,21 @@ def _replay_line(report: dict) -> str:
     )
 
 
-def _cmd_sumo_config(args: argparse.Namespace) -> None:
+def _window(args: argparse.Namespace) -> tuple[float | None, float | None]:
+    """``--begin`` and ``--end`` in seconds (None: not given)."""
     from .core.clock import parse_clock
-    from .fleet.sumocfg import write_calibrated_config
 
     begin = parse_clock(args.begin, "--begin") if args.begin is not None else None
     end = parse_clock(args.end, "--end") if args.end is not None else None
     if begin is not None and end is not None and not end > begin:
         raise InputError(f"--end ({args.end}) must be after --begin ({args.begin})")
+    return begin, end
+
+
+def _cmd_sumo_config(args: argparse.Namespace) -> None:
+    from .fleet.sumocfg import write_calibrated_config
+
+    begin, end = _window(args)
     config = replace(_SIM, meso=not args.micro, signals=args.signals, seed=args.seed)
     report = write_calibrated_config(
         args.calibration, args.method, args.out, config, begin, end, args.net
@@ -234,7 +241,6 @@ def _cmd_sumo_config(args: argparse.Namespace) -> None:
 def _cmd_simulate(args: argparse.Namespace) -> None:
     import numpy as np
 
-    from .core.clock import parse_clock
     from .core.network import load_network
     from .core.weights import TravelTimes
     from .fleet.requests import build_requests, request_span
@@ -242,10 +248,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     from .fleet.sweep import tuned_driving
 
     progress = not args.quiet
-    begin = parse_clock(args.begin, "--begin") if args.begin is not None else None
-    end = parse_clock(args.end, "--end") if args.end is not None else None
-    if begin is not None and end is not None and not end > begin:
-        raise InputError(f"--end ({args.end}) must be after --begin ({args.begin})")
+    begin, end = _window(args)
     correction = _speed_correction(args.speed_correction)
     config = replace(
         _SIM,
@@ -296,6 +299,12 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if not k["complete"]:
         print(f"run incomplete: {k['failure']}", file=sys.stderr)
     print(f"results written to {out}")
+
+
+def _add_mode(p: argparse.ArgumentParser) -> None:
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--meso", action="store_true", help="mesoscopic SUMO (the default)")
+    mode.add_argument("--micro", action="store_true", help="microscopic SUMO")
 
 
 def _add_common(p: argparse.ArgumentParser, pool_help: str) -> None:
@@ -395,9 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--end",
         help=f"HH:MM (default: {_SIM.drain_s / 60:.0f} min after the last request, to drain)",
     )
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--meso", action="store_true", help="mesoscopic SUMO (the default)")
-    mode.add_argument("--micro", action="store_true", help="microscopic SUMO")
+    _add_mode(p)
     p.add_argument(
         "--demand-scale", type=float, default=1.0, help="resample K times as many requests"
     )
@@ -423,9 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", required=True, help="output directory of a calibration")
     p.add_argument("--method", required=True, help="its method to drive (mfm, ssm, asm, rsm)")
     p.add_argument("--net", help="the calibration's network, if not where it was calibrated")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--meso", action="store_true", help="mesoscopic SUMO (the default)")
-    mode.add_argument("--micro", action="store_true", help="microscopic SUMO")
+    _add_mode(p)
     p.add_argument("--begin", help="HH:MM of the first period to tune (default: the first trip)")
     p.add_argument("--end", help="HH:MM of the window's end (default: after the last trip)")
     p.add_argument(

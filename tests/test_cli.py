@@ -81,6 +81,15 @@ def test_calibrate_end_to_end_from_osm(root, midtown_trips, tmp_path):
     assert "mfm" in proc.stdout and "held_out" in proc.stdout
 
 
+@pytest.mark.parametrize(
+    "command", [[], ["calibrate"], ["simulate"], ["sumo-config"], ["run"], ["export", "fleetpy"]]
+)
+def test_every_help_lists_the_options(command):
+    proc = cli(*command, "--help")
+    assert proc.returncode == 0, proc.stderr
+    assert "usage:" in proc.stdout
+
+
 def test_net_command(root, tmp_path):
     proc = cli(
         "net", root / "nets/west-oakland/west-oakland.osm.gz", "-o", tmp_path / "wo.net.xml.gz"
