@@ -126,9 +126,7 @@ def write_routes(path: str | Path, trips: pd.DataFrame) -> Path:
     return write_text_atomic(path, "".join(lines))
 
 
-def check_config(
-    sumocfg: Path, network: Network, trips: pd.DataFrame, seed: int = 0
-) -> pd.DataFrame:
+def check_config(sumocfg: Path, trips: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
     """Drive the replayed ``trips`` with plain ``sumo -c sumocfg`` (no Python in the loop);
     their ``simulated_s`` and ``waiting_s`` replaced by what that run took."""
     trips = trips[trips.route != ""].reset_index(drop=True)
@@ -242,7 +240,7 @@ def write_calibrated_config(
         files = _write_config_files(staged, network, tuning, config, weights)
         report = tuning.report()
         kept = pd.concat([p.kept for p in tuning.periods], ignore_index=True)
-        checked = check_config(staged / "calibrated.sumocfg", network, kept, config.seed)
+        checked = check_config(staged / "calibrated.sumocfg", kept, config.seed)
         report["config_check"] = replay_table(checked)
         report["files"] = [f.name for f in files]
         files.append(write_text_atomic(staged / "replay.json", json.dumps(report, indent=2) + "\n"))
