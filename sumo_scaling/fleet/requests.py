@@ -92,13 +92,13 @@ def requests_from_calibration(
     pickup = trips.pickup_time.to_numpy().astype("datetime64[s]")
     second = (pickup - pickup.astype("datetime64[D]")).astype(np.int64)
     begin = trips.period_begin_s.to_numpy(float)
-    order = np.argsort(begin + np.mod(second - begin, period_s), kind="stable")
+    time_s = begin + np.mod(second - begin, period_s)
+    order = np.argsort(time_s, kind="stable")
     trips = trips.iloc[order]
-    begin = begin[order]
     return pd.DataFrame(
         {
             "request_id": [f"r{i}" for i in range(len(trips))],
-            "request_time_s": begin + np.mod(second[order] - begin, period_s),
+            "request_time_s": time_s[order],
             "origin": network.index(trips.origin_edge),
             "origin_pos_m": trips.origin_pos_m.to_numpy(float),
             "destination": network.index(trips.destination_edge),

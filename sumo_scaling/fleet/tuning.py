@@ -89,6 +89,18 @@ def passage_terms(
     )
 
 
+def _shrunk_edge_means(
+    n_edges: int, edge: np.ndarray, values: np.ndarray, shrink: float
+) -> np.ndarray:
+    """Each edge's mean of ``values`` over its passages, shrunk toward the median of those means
+    by ``shrink`` passages; the median for an edge without passages."""
+    count = np.bincount(edge, minlength=n_edges)
+    sums = np.bincount(edge, values, minlength=n_edges)
+    seen = count > 0
+    median = float(np.median(sums[seen] / count[seen]))
+    return np.where(seen, (sums + shrink * median) / (count + shrink), median)
+
+
 def fit_delays(
     n_edges: int,
     edge: np.ndarray,
@@ -108,7 +120,6 @@ def fit_delays(
     if len(edge) == 0:
         return EdgeDelays(np.zeros(n_edges), 0.0)
     count = np.bincount(edge, minlength=n_edges)
-    seen = count > 0
 
     def centred(x: np.ndarray) -> np.ndarray:
         return x - np.bincount(edge, x, minlength=n_edges)[edge] / count[edge]
@@ -126,10 +137,8 @@ def fit_delays(
     elif vary2:
         drag = float(z2 @ (y - z1)) / float(z2 @ z2)
     share, drag = float(np.clip(share, 0.5, 1.5)), max(float(drag), 0.0)
-    sums = np.bincount(edge, duration_s - share * drive_s - drag * pace_before, minlength=n_edges)
-    median = float(np.median(sums[seen] / count[seen]))
-    delay = (sums + shrink * median) / (count + shrink)
-    return EdgeDelays(np.where(seen, delay, median), drag, share)
+    rest = duration_s - share * drive_s - drag * pace_before
+    return EdgeDelays(_shrunk_edge_means(n_edges, edge, rest, shrink), drag, share)
 
 
 def edge_residuals_s(
@@ -140,11 +149,7 @@ def edge_residuals_s(
     if len(passages.edge) == 0:
         return np.zeros(n_edges)
     e = passages.edge
-    count = np.bincount(e, minlength=n_edges)
-    sums = np.bincount(e, passages.duration_s - target_s[e], minlength=n_edges)
-    seen = count > 0
-    median = float(np.median(sums[seen] / count[seen]))
-    return (sums + shrink * median) / (count + shrink)
+    return _shrunk_edge_means(n_edges, e, passages.duration_s - target_s[e], shrink)
 
 
 def tuned_drive_s(
@@ -244,7 +249,6 @@ class SpeedTuning:
     """Tuned drive times for the periods of a window (``driving``: drive seconds per edge and
     period, on the periods of the calibrated ``traveltimes``), with each tuned period's rounds."""
 
-    name: str
     meso: bool
     driving: TravelTimes
     periods: list[PeriodTuning]
@@ -255,7 +259,7 @@ class SpeedTuning:
         first = pd.concat([p.first for p in self.periods], ignore_index=True)
         kept = pd.concat([p.kept for p in self.periods], ignore_index=True)
         return {
-            "network": self.name,
+            "network": self.driving.name,
             "mode": "meso" if self.meso else "micro",
             "window_s": [float(self.driving.begin_s[0]), float(self.driving.end_s[-1])],
             "rounds": [replay_table(first), replay_table(kept)],
@@ -322,4 +326,4 @@ def tune_window(
                 network, periods.traveltime_s[i], tuned[near].delays, meso, options
             )
     driving = TravelTimes(periods.name, periods.begin_s, periods.end_s, drive)
-    return SpeedTuning(periods.name, meso, driving, [tuned[i] for i in sorted(tuned)])
+    return SpeedTuning(meso, driving, [tuned[i] for i in sorted(tuned)])
