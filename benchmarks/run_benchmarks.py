@@ -19,7 +19,8 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 - ``replay``: driving speeds tuned with SUMO in the loop (``sumo-config``) on the June 2016
   burst, 21:00-21:30, for the ASM, SSM and RSM networks in meso and micro: the last round's
   replay against the calibrated and the recorded times, the check of the written config with plain
-  ``sumo``, SUMO runs and wall time;
+  ``sumo``, SUMO runs and wall time; ``replay_held_out``: ASM's speeds tuned on a random half
+  of those trips, the written config driven by plain ``sumo`` on the other half;
 - ``controller``: one operator batch (1,500 vehicles, 150 requests) on Manhattan;
 - ``fleet``: whole fleet simulations at realistic demand (the March weekday resampled to
   ~300,000 requests a day), 1,500 and 7,500 taxis, meso and micro, as real-time factor; on
@@ -419,6 +420,42 @@ def bench_replay(tmp: Path, methods=("asm", "ssm", "rsm"), modes=("meso", "micro
     return rows
 
 
+def bench_replay_held_out(tmp: Path, method: str = "asm", modes=("meso", "micro")) -> list:
+    """Speeds tuned on a random half of the June burst's trips, the written config driven by
+    plain ``sumo`` on the other half (trips the tuning never saw)."""
+    from sumo_scaling.fleet.replay import replay, replay_table
+    from sumo_scaling.fleet.simulation import SimulationConfig
+    from sumo_scaling.fleet.sumocfg import calibration_inputs, check_config, write_config_files
+    from sumo_scaling.fleet.tuning import tune_window
+
+    network, times, requests, weights = calibration_inputs(tmp / "june-calibration", method)
+    half = np.random.default_rng(0).random(len(requests)) < 0.5
+    t = requests.request_time_s.to_numpy()
+    rows = []
+    for mode in modes:
+        clock = time.perf_counter()
+        config = SimulationConfig(
+            meso=mode == "meso", fleet=1, begin_s=float(t.min()), end_s=float(t.max()) + 1.0
+        ).validated()
+        tuning = tune_window(network, requests[half], times, config)
+        out = tmp / f"held-out-{method}-{mode}"
+        out.mkdir(exist_ok=True)
+        write_config_files(out, network, tuning, config, weights)
+        unseen = replay(network, requests[~half], times, config)
+        checked = check_config(out / "calibrated.sumocfg", unseen, config.seed)
+        row = {
+            "method": method,
+            "mode": mode,
+            "tuned_on": tuning.report()["rounds"][-1],
+            "held_out_at_calibrated_speeds": replay_table(unseen),
+            "held_out_plain_sumo": replay_table(checked),
+            "wall_s": round(time.perf_counter() - clock, 1),
+        }
+        print("replay_held_out", row, flush=True)
+        rows.append(row)
+    return rows
+
+
 def bench_controller(net, factor: float, repeats: int = 20) -> dict:
     """One batch on edge times of ``factor`` x free flow (Manhattan's MFM factors are 2-3)."""
     from sumo_scaling.fleet.operator import FleetController
@@ -566,6 +603,8 @@ def main() -> None:
                 result[name] = bench_workload(tmp, days, n, pool, *rest)
         if "replay" in sections:
             result["replay"] = bench_replay(tmp)
+        if "replay_held_out" in sections:
+            result["replay_held_out"] = bench_replay_held_out(tmp)
         if "day" in sections:
             result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
             for r in result["day"]:
@@ -576,6 +615,15 @@ def main() -> None:
 
 def print_table(result: dict) -> None:
     print("\n| benchmark | value |\n|---|---|")
+    for r in result.get("replay_held_out", []):
+        a, b = r["tuned_on"], r["held_out_plain_sumo"]
+        print(
+            f"| replay {r['method']} {r['mode']}, tuned on half the trips / plain sumo on the "
+            f"other half, simulated vs calibrated median / p95, total ratio | "
+            f"{a['simulated_vs_calibrated']['median_s']} / {a['simulated_vs_calibrated']['p95_s']}"
+            f" s, {a['simulated_over_calibrated']}; {b['simulated_vs_calibrated']['median_s']} / "
+            f"{b['simulated_vs_calibrated']['p95_s']} s, {b['simulated_over_calibrated']} |"
+        )
     for r in result.get("replay", []):
         a, b = r["simulated_vs_calibrated"], r["plain_sumo"]["simulated_vs_calibrated"]
         print(

@@ -14,7 +14,7 @@ from sumo_scaling.core.network import load_network
 from sumo_scaling.core.weights import TravelTimes
 from sumo_scaling.fleet.replay import replay
 from sumo_scaling.fleet.simulation import SimulationConfig
-from sumo_scaling.fleet.tuning import tune_window
+from sumo_scaling.fleet.tuning import TuningOptions, tune_window
 
 BEGIN = 8 * 3600.0
 
@@ -82,6 +82,27 @@ def test_tuned_speeds_bring_edge_and_trip_times_to_the_targets(signal_grid, tmp_
     report = tuning.report()
     assert report["sumo_runs"] == len(period.rounds) <= 5
     assert report["rounds"][-1]["simulated_over_calibrated"] == pytest.approx(after, abs=1e-3)
+
+
+def test_routes_take_what_an_edge_cannot_from_their_other_edges(signal_grid):
+    """Half the edges, drawn at random, calibrated at free flow, which SUMO's signals do not
+    allow in micro within the speed cap, the others at 2 x: the routes keep their calibrated
+    times, the shortfall taken from their slower edges; edge by edge (a huge edge weight) they
+    stay slow."""
+    net, requests, _ = signal_grid
+    factor = np.where(np.random.default_rng(1).random(net.n_edges) < 0.5, 1.0, 2.0)
+    target = factor * net.free_flow_time_s
+    tt = TravelTimes("mixed", np.array([BEGIN]), np.array([BEGIN + 1800]), target[None, :])
+    config = SimulationConfig(fleet=1, begin_s=BEGIN, end_s=BEGIN + 1800, meso=False)
+    ratio, over = {}, {}
+    for weight in (TuningOptions.edge_weight, 1e6):
+        options = TuningOptions(max_rounds=4, edge_weight=weight)
+        period = tune_window(net, requests, tt, config, options).periods[0]
+        ratio[weight] = period.kept.simulated_s.sum() / period.kept.calibrated_s.sum()
+        over[weight] = period.rounds[0]["edges_over_target"]
+    assert over[TuningOptions.edge_weight] > 0.2 * net.n_edges
+    assert ratio[TuningOptions.edge_weight] == pytest.approx(1.0, abs=0.05)
+    assert ratio[1e6] > ratio[TuningOptions.edge_weight] + 0.05
 
 
 def test_vehroute_passages_sum_to_the_trip(signal_grid, tmp_path):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import scipy.sparse as sp
 from sumolib import xml as sumoxml
 
 from ..core.accuracy import error_stats
@@ -63,20 +64,34 @@ def read_traversals(vehroutes: str | Path, network: Network) -> Traversals:
     return Traversals(*(np.concatenate(x) for x in (edges, previous, durations)))
 
 
+def route_matrix(network: Network, routes, pos_m, arrival_m) -> sp.csr_matrix:
+    """Routes x edges: the share of each edge a route drives, its first and last edge counted
+    from ``pos_m`` and to ``arrival_m`` (an empty route is a row of zeros)."""
+    idx = [network.index(route) if route else np.zeros(0, np.int64) for route in routes]
+    n_edges = np.array([len(i) for i in idx])
+    ends = np.cumsum(n_edges)
+    starts, used = ends - n_edges, n_edges > 0
+    cols = np.concatenate(idx) if len(idx) else np.zeros(0, np.int64)
+    share = np.ones(len(cols))
+    length = network.length_m
+    first, last = starts[used], ends[used] - 1
+    share[first], share[last] = end_fractions(
+        length[cols[first]],
+        length[cols[last]],
+        np.asarray(pos_m, float)[used],
+        np.asarray(arrival_m, float)[used],
+        n_edges[used] == 1,
+    )
+    rows = np.repeat(np.arange(len(idx)), n_edges)
+    shape = (len(idx), network.n_edges)
+    return sp.csr_matrix((np.clip(share, 0.0, 1.0), (rows, cols)), shape=shape)
+
+
 def path_times_s(network: Network, routes, pos_m, arrival_m, edge_s: np.ndarray) -> np.ndarray:
-    """Time of each route on ``edge_s``, its first and last edge counted by the share driven."""
-    out = np.full(len(routes), np.nan)
-    for i, route in enumerate(routes):
-        if not route:
-            continue
-        idx = network.index(route)
-        frac = np.ones(len(idx))
-        length = network.length_m[idx]
-        frac[0], frac[-1] = end_fractions(
-            length[0], length[-1], pos_m[i], arrival_m[i], len(idx) == 1
-        )
-        out[i] = float(np.sum(np.clip(frac, 0, 1) * edge_s[idx]))
-    return out
+    """Time of each route on ``edge_s``, its first and last edge counted by the share driven
+    (NaN for an empty route)."""
+    times = route_matrix(network, routes, pos_m, arrival_m) @ edge_s
+    return np.where([bool(r) for r in routes], times, np.nan)
 
 
 def replay(

@@ -182,7 +182,7 @@ def calibration_inputs(
     return network, TravelTimes.from_weight_file(weights, network, method), requests, weights
 
 
-def _write_config_files(
+def write_config_files(
     out: Path, network: Network, tuning: SpeedTuning, config: SimulationConfig, weights: Path
 ) -> list[Path]:
     """The .sumocfg and what it loads, in ``out``; the config first."""
@@ -237,7 +237,7 @@ def write_calibrated_config(
     # written beside OUT and checked there (the same relative paths), then moved in
     with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent) as tmp:
         staged = Path(tmp)
-        files = _write_config_files(staged, network, tuning, config, weights)
+        files = write_config_files(staged, network, tuning, config, weights)
         report = tuning.report()
         kept = pd.concat([p.kept for p in tuning.periods], ignore_index=True)
         checked = check_config(staged / "calibrated.sumocfg", kept, config.seed)

@@ -12,9 +12,13 @@ fitted by
 with one ``delay_e`` per edge (shrunk toward the median delay where an edge was passed only a
 few times) and one ``drive_share`` and ``drag_m`` for the network. The speed that then drives
 each edge in its calibrated time ``T_e`` is ``(drive_share * length_e + drag_m) / (T_e -
-delay_e)``, within the bounds of :class:`TuningOptions`. Each later round refits the model to the
-passages of every round (meso, whose rules the model describes), or adds to each edge's delay
-what its passages still took beyond ``T_e`` (micro, where it describes them only roughly). The
+delay_e)``, within the bounds of :class:`TuningOptions`. Where no speed within them is fast
+enough (an edge calibrated near free flow whose delay at a signal alone nearly fills ``T_e``),
+the replayed routes through that edge take the shortfall from their other edges: the edge times
+asked of SUMO are the bounded least-squares fit of the routes' calibrated times, each edge held
+close to its own (:func:`route_balanced_s`). Each later round refits the model to the passages of
+every round (meso, whose rules the model describes), or adds to each edge's delay what its
+passages still took beyond the time asked (micro, where it describes them only roughly). The
 rounds stop when the trips' mean error against their calibrated times stops falling, and the
 best round's speeds are kept.
 """
@@ -26,12 +30,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
+import scipy.sparse as sp
 
 from ..core.clock import format_clock
 from ..core.errors import InputError
 from ..core.network import Network
 from ..core.weights import TravelTimes
-from .replay import Traversals, replay, replay_table
+from .replay import Traversals, replay, replay_table, route_matrix
 from .simulation import SimulationConfig
 
 
@@ -44,7 +49,10 @@ class TuningOptions:
     ``speed_cap``: highest speed as a multiple of the road's limit (micro; meso has no cap, its
     drag being an artefact of the model and not of the road); ``min_trips``: requests a period
     needs to be tuned on, ``max_trips``: the most it is tuned on (a sample);
-    ``free_flow_period_s``: periods tuned on free-flow times, which have none."""
+    ``free_flow_period_s``: periods tuned on free-flow times, which have none;
+    ``edge_weight``: how much each edge's own calibrated time weighs, per route driving it,
+    against the routes' times where an edge cannot be driven in its own
+    (:func:`route_balanced_s`)."""
 
     max_rounds: int = 5
     min_gain: float = 0.02
@@ -54,12 +62,15 @@ class TuningOptions:
     min_trips: int = 20
     max_trips: int = 2000
     free_flow_period_s: float = 1800.0
+    edge_weight: float = 0.1
 
     def validated(self) -> TuningOptions:
         if self.max_rounds < 1:
             raise InputError(f"max_rounds must be at least 1, got {self.max_rounds}")
         if not (0 < self.min_drive_share <= 1 and self.speed_cap >= 1 and self.min_gain >= 0):
             raise InputError("need 0 < min_drive_share <= 1, speed_cap >= 1 and min_gain >= 0")
+        if not self.edge_weight > 0:
+            raise InputError(f"edge_weight must be positive, got {self.edge_weight}")
         if not (1 <= self.min_trips <= self.max_trips and self.free_flow_period_s > 0):
             raise InputError("need 1 <= min_trips <= max_trips and free_flow_period_s > 0")
         return self
@@ -152,6 +163,104 @@ def edge_residuals_s(
     return _shrunk_edge_means(n_edges, e, passages.duration_s - target_s[e], shrink)
 
 
+def _speed_cap_mps(network: Network, target_s: np.ndarray, options: TuningOptions) -> np.ndarray:
+    return np.maximum(network.speed_mps * options.speed_cap, network.length_m / target_s)
+
+
+def shortest_edge_s(
+    network: Network,
+    target_s: np.ndarray,
+    delays: EdgeDelays,
+    meso: bool,
+    options: TuningOptions,
+) -> np.ndarray:
+    """The fewest seconds the junction model lets SUMO take on each edge: its delay plus the
+    least driving time the bounds of :class:`TuningOptions` allow."""
+    room = options.min_drive_share * target_s
+    if not meso:
+        reach = delays.drive_share * network.length_m + delays.drag_m
+        room = np.maximum(room, reach / _speed_cap_mps(network, target_s, options))
+    return delays.delay_s + room
+
+
+def trip_end_s(
+    trips: pd.DataFrame, routes: sp.csr_matrix, asked_s: np.ndarray, passages: Traversals
+) -> float:
+    """Mean seconds a replayed trip took beyond its edges: its simulated time less the shares
+    of ``asked_s`` its route drives and less what its inner edges' passages took beyond
+    ``asked_s`` (starting, stopping, the whole junction after a partly driven first edge)."""
+    arrived = trips.simulated_s.notna().to_numpy()
+    if not arrived.any():
+        return 0.0
+    asked_routes = float((routes @ asked_s)[arrived].sum())
+    beyond = float(np.sum(passages.duration_s - asked_s[passages.edge]))
+    return (float(trips.simulated_s[arrived].sum()) - asked_routes - beyond) / int(arrived.sum())
+
+
+def route_balanced_s(
+    routes: sp.csr_matrix,
+    target_s: np.ndarray,
+    shortest_s: np.ndarray,
+    edge_weight: float,
+    end_s: float = 0.0,
+) -> np.ndarray:
+    """Edge seconds y >= ``shortest_s`` that keep ``routes`` (routes x edges, the share of each
+    edge driven) at their times on ``target_s``, with ``end_s`` seconds that each route takes
+    beyond its edges (:func:`trip_end_s`).
+
+    min ||R y + end_s - R T||² + ``edge_weight`` Σ_e r_e (y_e - T_e)² (r_e: the routes' shares
+    of edge e): where an edge cannot be driven in its target, the routes through it take the
+    difference from their other edges. y = T where every edge can and ``end_s`` is 0; edges no
+    route drives keep max(T, ``shortest_s``).
+    """
+    from scipy.optimize import minimize
+
+    y = np.maximum(target_s, shortest_s)
+    share = np.asarray(routes.sum(axis=0)).ravel()
+    used = np.flatnonzero(share > 0)
+    if end_s == 0 and not np.any(shortest_s[used] > target_s[used]):
+        return y
+    r = routes[:, used].tocsr()
+    rt = r.T.tocsr()
+    t, lo, w = target_s[used], shortest_s[used], edge_weight * share[used]
+    route_s = r @ t - end_s * (np.diff(r.indptr) > 0)
+    scale = np.sqrt(2.0 * np.asarray(r.multiply(r).sum(axis=0)).ravel() + 2.0 * w)
+
+    def value_grad(u: np.ndarray) -> tuple[float, np.ndarray]:
+        x = u / scale
+        res, dev = r @ x - route_s, x - t
+        return float(res @ res + w @ (dev * dev)), (2.0 * (rt @ res) + 2.0 * w * dev) / scale
+
+    found = minimize(
+        value_grad,
+        y[used] * scale,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=[(b, None) for b in lo * scale],
+        options={"maxiter": 5000, "ftol": 1e-12, "gtol": 1e-9},
+    )
+    y[used] = np.maximum(found.x / scale, lo)
+    return y
+
+
+def drive_for_s(
+    network: Network,
+    edge_s: np.ndarray,
+    target_s: np.ndarray,
+    delays: EdgeDelays,
+    meso: bool,
+    options: TuningOptions,
+) -> np.ndarray:
+    """Seconds to drive each edge at (length / speed) so that SUMO takes ``edge_s`` on it, by
+    the junction model and within the bounds of :class:`TuningOptions` (``target_s``: the
+    calibrated times the least driving share is a share of)."""
+    room = np.maximum(edge_s - delays.delay_s, options.min_drive_share * target_s)
+    speed = (delays.drive_share * network.length_m + delays.drag_m) / room
+    if not meso:
+        speed = np.minimum(speed, _speed_cap_mps(network, target_s, options))
+    return network.length_m / speed
+
+
 def tuned_drive_s(
     network: Network,
     target_s: np.ndarray,
@@ -159,13 +268,16 @@ def tuned_drive_s(
     meso: bool,
     options: TuningOptions,
 ) -> np.ndarray:
-    """Seconds to drive each edge at (length / speed) so that SUMO takes ``target_s`` on it."""
-    room = np.maximum(target_s - delays.delay_s, options.min_drive_share * target_s)
-    speed = (delays.drive_share * network.length_m + delays.drag_m) / room
-    if not meso:
-        cap = np.maximum(network.speed_mps * options.speed_cap, network.length_m / target_s)
-        speed = np.minimum(speed, cap)
-    return network.length_m / speed
+    """Seconds to drive each edge at so that SUMO takes ``target_s`` on it, edge by edge (a
+    period without replayed routes)."""
+    return drive_for_s(network, target_s, target_s, delays, meso, options)
+
+
+def expected_edge_s(network: Network, drive_s: np.ndarray, delays: EdgeDelays) -> np.ndarray:
+    """The seconds the junction model expects SUMO to take on each edge driven at
+    length / ``drive_s``."""
+    reach = delays.drive_share * network.length_m + delays.drag_m
+    return delays.delay_s + reach * drive_s / network.length_m
 
 
 @dataclass
@@ -209,7 +321,7 @@ def tune_period(
     meso = config.meso
     target = traveltimes.at(config.begin_s, network)
     delays = EdgeDelays(np.zeros(network.n_edges), 0.0)
-    drive, routes = target.copy(), None
+    drive, routes, along = target.copy(), None, None
     terms: list[tuple[np.ndarray, ...]] = []
     result = PeriodTuning(config.begin_s, config.end_s, drive, delays)
     best = math.inf
@@ -230,17 +342,26 @@ def tune_period(
         if gain < options.min_gain or k + 1 == options.max_rounds:
             break
         passages: Traversals = trips.attrs["traversals"]
+        if along is None:
+            along = route_matrix(network, routes, trips.origin_pos_m, trips.destination_pos_m)
+        asked = expected_edge_s(network, drive, delays)
+        end_s = trip_end_s(trips, along, asked, passages)
         if k == 0 or meso:
             terms.append(passage_terms(network, passages, network.length_m / drive))
             pooled = (np.concatenate(x) for x in zip(*terms))
             delays = fit_delays(network.n_edges, *pooled, options.shrink_passages)
         else:
-            rest = edge_residuals_s(network.n_edges, passages, target, options.shrink_passages)
+            rest = edge_residuals_s(network.n_edges, passages, asked, options.shrink_passages)
             delays = replace(delays, delay_s=delays.delay_s + rest)
+        shortest = shortest_edge_s(network, target, delays, meso, options)
+        driven = np.asarray(along.sum(axis=0)).ravel() > 0
         table["drag_m"] = round(delays.drag_m, 3)
         table["drive_share"] = round(delays.drive_share, 3)
         table["median_delay_s"] = round(float(np.median(delays.delay_s)), 3)
-        drive = tuned_drive_s(network, target, delays, meso, options)
+        table["trip_end_s"] = round(end_s, 3)
+        table["edges_over_target"] = int(np.sum(driven & (shortest > target)))
+        edge_s = route_balanced_s(along, target, shortest, options.edge_weight, end_s)
+        drive = drive_for_s(network, edge_s, target, delays, meso, options)
     return result
 
 
