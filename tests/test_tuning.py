@@ -65,7 +65,7 @@ def test_tuned_speeds_bring_edge_and_trip_times_to_the_targets(signal_grid, tmp_
     tuning = tune_window(net, requests, tt, config)
     period = tuning.periods[0]
     target = tt.traveltime_s[0]
-    first, kept = period.first, period.kept
+    first, kept = (t[t.route_kind == "distance"] for t in (period.first, period.kept))
     # at the calibrated speeds SUMO is slower than the targets (signals, junctions, meso's
     # headways); tuned, the edges take their calibrated times, and so do the trips but for
     # the junction at the end of a trip's first edge, which SUMO adds whole and the calibrated
@@ -98,11 +98,15 @@ def test_routes_take_what_an_edge_cannot_from_their_other_edges(signal_grid):
     for weight in (TuningOptions.edge_weight, 1e6):
         options = TuningOptions(max_rounds=4, edge_weight=weight)
         period = tune_window(net, requests, tt, config, options).periods[0]
-        ratio[weight] = period.kept.simulated_s.sum() / period.kept.calibrated_s.sum()
+        for kind, trips in period.kept.groupby("route_kind"):
+            ratio[weight, kind] = trips.simulated_s.sum() / trips.calibrated_s.sum()
         over[weight] = period.rounds[0]["edges_over_target"]
     assert over[TuningOptions.edge_weight] > 0.2 * net.n_edges
-    assert ratio[TuningOptions.edge_weight] == pytest.approx(1.0, abs=0.05)
-    assert ratio[1e6] > ratio[TuningOptions.edge_weight] + 0.05
+    # the fastest routes by the calibrated times run mostly on the fast edges, with less to
+    # take from
+    assert ratio[TuningOptions.edge_weight, "distance"] == pytest.approx(1.0, abs=0.05)
+    for kind in ("distance", "fastest"):
+        assert ratio[1e6, kind] > ratio[TuningOptions.edge_weight, kind] + 0.05
 
 
 def test_vehroute_passages_sum_to_the_trip(signal_grid, tmp_path):
@@ -184,3 +188,19 @@ def test_sumo_config_bad_input_is_one_line(calibration, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "asm weight file not found" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_a_sumo_failure_mid_tuning_is_one_line_and_writes_nothing(
+    calibration, tmp_path, capsys, monkeypatch
+):
+    """Speeds SUMO refuses (negative) after the first round: SUMO's own message in one line,
+    exit 1, and no OUT."""
+    import sumo_scaling.fleet.tuning as tuning
+
+    monkeypatch.setattr(tuning, "drive_for_s", lambda network, *args: -network.free_flow_time_s)
+    out = tmp_path / "cfg"
+    assert _sumo_config(calibration, out, "--meso", "-q") == 1
+    err = capsys.readouterr().err.strip()
+    assert "SUMO failed replaying" in err and "Departure speed" in err, err
+    assert len(err.splitlines()) == 1
+    assert not out.exists() and not list(tmp_path.glob(".cfg.*"))

@@ -265,7 +265,7 @@ def findroute_distance_routes(
     """Shortest-distance routes by libsumo ``simulation.findRoute``, the reference for the Router.
 
     SUMO's minor-link and turnaround penalties are off, so findRoute minimises distance (see
-    :func:`findroute_on_length`). Starts and closes a libsumo simulation; ``timing`` receives
+    :func:`findroute_on_weights`). Starts and closes a libsumo simulation; ``timing`` receives
     ``route_s``, the seconds spent in findRoute alone.
     """
     import libsumo
@@ -285,24 +285,25 @@ def findroute_distance_routes(
     )
     try:
         edges = libsumo.edge.getIDList()
-        return findroute_on_length(
+        return findroute_on_weights(
             pairs, edges, [libsumo.lane.getLength(f"{e}_0") for e in edges], timing
         )
     finally:
         libsumo.close()
 
 
-def findroute_on_length(
-    pairs, edges, length_m, timing: dict | None = None
+def findroute_on_weights(
+    pairs, edges, weight, timing: dict | None = None
 ) -> list[tuple[list[str], float]]:
-    """Routes by the running libsumo's ``findRoute`` with each of ``edges`` timed at its length.
+    """Routes by the running libsumo's ``findRoute`` with each of ``edges`` timed at its
+    ``weight`` (its length: shortest-distance routes; its travel time: fastest routes).
 
     Returns ``(edges, length_m)`` per pair of edge ids (no edges where it finds no route).
     """
     import libsumo
 
-    for e, length in zip(edges, length_m):
-        libsumo.edge.adaptTraveltime(e, float(length))
+    for e, w in zip(edges, weight):
+        libsumo.edge.adaptTraveltime(e, float(w))
     out = []
     clock = time.perf_counter()
     for a, b in pairs:

@@ -22,13 +22,15 @@ from ..core.accuracy import error_stats
 from ..core.clock import format_clock
 from ..core.errors import InputError, SumoError
 from ..core.network import Network
-from ..core.routing import end_fractions, findroute_on_length
+from ..core.routing import end_fractions, findroute_on_weights
 from ..core.tripinfo import read_tripinfo
 from ..core.weights import TravelTimes
 from .simulation import SimulationConfig
 from .sumo import set_edge_speeds, start_sumo, sumo_message
 
 DRAIN_S = 3600.0
+#: How a replayed trip is routed: as the calibration did, and as a taxi or duarouter would.
+ROUTE_KINDS = ("distance", "fastest")
 
 
 @dataclass(frozen=True)
@@ -101,16 +103,20 @@ def replay(
     config: SimulationConfig,
     drive_s: np.ndarray | None = None,
     routes: list[tuple[str, ...]] | None = None,
+    fastest_too: bool = False,
 ) -> pd.DataFrame:
     """Drive the requests of ``[config.begin_s, config.end_s)`` as plain vehicles in SUMO's mode
-    of ``config``; one row per trip.
+    of ``config``; one row per trip and route.
 
-    Columns: ``request_id``, ``recorded_s``, ``calibrated_s`` (route time on the period's edge
-    times), ``simulated_s`` (SUMO's tripinfo duration, NaN if it did not arrive) and
-    ``waiting_s`` (its time standing: signals, yielding, queues). Each edge is driven at the
+    Each request is driven on its shortest-distance route (``route_kind`` "distance"), and with
+    ``fastest_too`` also on its fastest route by the period's edge times ("fastest": the route
+    a taxi or duarouter takes on them). Columns: ``request_id``, ``vehicle`` (SUMO's id without
+    the ``replay:`` prefix), ``route_kind``, ``recorded_s``, ``calibrated_s`` (route time on the
+    period's edge times), ``simulated_s`` (SUMO's tripinfo duration, NaN if it did not arrive)
+    and ``waiting_s`` (its time standing: signals, yielding, queues). Each edge is driven at the
     speed that takes ``drive_s`` (default: the calibrated times). The routes (found with
-    findRoute unless given) are kept in ``attrs["routes"]`` for another replay of the same trips,
-    the edge passages in ``attrs["traversals"]``.
+    findRoute unless given, one per row) are kept in ``attrs["routes"]`` for another replay of
+    the same trips, the edge passages in ``attrs["traversals"]``.
     """
     import libsumo
 
@@ -121,6 +127,9 @@ def replay(
         raise InputError(
             f"no trips to replay between {format_clock(begin_s)} and {format_clock(end_s)}"
         )
+    kinds = ROUTE_KINDS if fastest_too else ROUTE_KINDS[:1]
+    sel = pd.concat([sel.assign(route_kind=k) for k in kinds], ignore_index=True)
+    vehicle = sel.request_id.astype(str) + np.where(sel.route_kind == "fastest", ":fastest", "")
     window = f"{format_clock(begin_s)}-{format_clock(end_s)}"
     tt = traveltimes.at(begin_s, network)
     pos = sel.origin_pos_m.to_numpy(float)
@@ -132,15 +141,12 @@ def replay(
         try:
             start_sumo(network, work, config, tripinfo, extra_args=extra)
             if routes is None:
-                ids = network.edge_id
-                pairs = [(ids[o], ids[d]) for o, d in zip(sel.origin, sel.destination)]
-                found = findroute_on_length(pairs, ids, network.length_m)
-                routes = [tuple(edges) for edges, _ in found]
+                routes = _find_routes(network, sel, {"distance": network.length_m, "fastest": tt})
             set_edge_speeds(network, network.length_m / (tt if drive_s is None else drive_s))
             for i, route in enumerate(routes):
                 if not route:
                     continue
-                rid = f"replay:{sel.request_id.iat[i]}"
+                rid = f"replay:{vehicle.iat[i]}"
                 libsumo.route.add(f"route:{rid}", list(route))
                 libsumo.vehicle.add(
                     rid,
@@ -167,14 +173,16 @@ def replay(
     trips = pd.DataFrame(
         {
             "request_id": sel.request_id,
+            "vehicle": vehicle,
+            "route_kind": sel.route_kind,
             "request_time_s": sel.request_time_s.to_numpy(float),
             "origin_pos_m": pos,
             "destination_pos_m": arrival,
             "route": [" ".join(r) for r in routes],
             "recorded_s": sel.recorded_duration_s.to_numpy(),
             "calibrated_s": path_times_s(network, routes, pos, arrival, tt),
-            "simulated_s": sel.request_id.map(simulated).to_numpy(float),
-            "waiting_s": sel.request_id.map(waiting).to_numpy(float),
+            "simulated_s": vehicle.map(simulated).to_numpy(float),
+            "waiting_s": vehicle.map(waiting).to_numpy(float),
         }
     )
     trips.attrs["routes"] = routes
@@ -182,8 +190,34 @@ def replay(
     return trips
 
 
+def _find_routes(
+    network: Network, sel: pd.DataFrame, weights: dict[str, np.ndarray]
+) -> list[tuple[str, ...]]:
+    """Each row's route by the running libsumo's findRoute on the weights of its ``route_kind``."""
+    ids = network.edge_id
+    routes: list[tuple[str, ...]] = [()] * len(sel)
+    for kind, weight in weights.items():
+        rows = np.flatnonzero(sel.route_kind.to_numpy() == kind)
+        if len(rows) == 0:
+            continue
+        pairs = [(ids[sel.origin.iat[i]], ids[sel.destination.iat[i]]) for i in rows]
+        for i, (edges, _) in zip(rows, findroute_on_weights(pairs, ids, weight)):
+            routes[i] = tuple(edges)
+    return routes
+
+
 def replay_table(trips: pd.DataFrame) -> dict:
-    """Median and 95 % absolute error (s) between simulated, calibrated and recorded times."""
+    """Median and 95 % absolute error (s) between simulated, calibrated and recorded times, on
+    the trips' shortest-distance routes; where some were driven on their fastest routes too,
+    the same for those under ``fastest_routes``."""
+    kind = trips.route_kind if "route_kind" in trips else pd.Series("distance", trips.index)
+    out = _error_table(trips[kind == "distance"])
+    if (kind == "fastest").any():
+        out["fastest_routes"] = _error_table(trips[kind == "fastest"])
+    return out
+
+
+def _error_table(trips: pd.DataFrame) -> dict:
     ok = trips.dropna(subset=["simulated_s", "calibrated_s"])
     pairs = {
         "simulated_vs_calibrated": (ok.simulated_s, ok.calibrated_s),

@@ -113,12 +113,13 @@ def write_vtypes(path: str | Path, config: SimulationConfig) -> Path:
 
 
 def write_routes(path: str | Path, trips: pd.DataFrame) -> Path:
-    """The replayed trips (with a ``route`` column) as a SUMO route file, by departure."""
-    trips = trips.sort_values(["request_time_s", "request_id"], kind="stable")
+    """The replayed trips (with ``vehicle`` and ``route`` columns) as a SUMO route file, by
+    departure."""
+    trips = trips.sort_values(["request_time_s", "vehicle"], kind="stable")
     lines = ['<?xml version="1.0" encoding="UTF-8"?>\n', "<routes>\n"]
     for row in trips.itertuples():
         lines.append(
-            f'    <vehicle id={quoteattr(str(row.request_id))} depart="{row.request_time_s:.0f}" '
+            f'    <vehicle id={quoteattr(str(row.vehicle))} depart="{row.request_time_s:.0f}" '
             f'departPos="{row.origin_pos_m:.2f}" arrivalPos="{row.destination_pos_m:.2f}" '
             f'departSpeed="0">\n        <route edges={quoteattr(row.route)}/>\n    </vehicle>\n'
         )
@@ -157,8 +158,8 @@ def check_config(sumocfg: Path, trips: pd.DataFrame, seed: int = 0) -> pd.DataFr
         vehicles, _ = read_tripinfo(tripinfo)
     arrived = vehicles[vehicles.arrival_s >= 0]
     out = trips.copy()
-    out["simulated_s"] = out.request_id.map(dict(zip(arrived.vehicle, arrived.duration_s)))
-    out["waiting_s"] = out.request_id.map(dict(zip(arrived.vehicle, arrived.waiting_s)))
+    out["simulated_s"] = out.vehicle.map(dict(zip(arrived.vehicle, arrived.duration_s)))
+    out["waiting_s"] = out.vehicle.map(dict(zip(arrived.vehicle, arrived.waiting_s)))
     return out
 
 

@@ -2,9 +2,9 @@
 
 SUMO drives an edge slower than its speed says: it adds the time at the edge's junction (micro's
 signals, priorities, turns and acceleration; meso's headways) and, after a slow edge, time that
-depends on that edge's speed. The recorded trips of a period are replayed (:func:`.replay.replay`),
-and every passage of a vehicle over an inner edge of its route (SUMO's vehroute exit times) is
-fitted by
+depends on that edge's speed. The recorded trips of a period are replayed (:func:`.replay.replay`)
+on their shortest-distance routes and on their fastest routes by the calibrated times, and every
+passage of a vehicle over an inner edge of its route (SUMO's vehroute exit times) is fitted by
 
     seconds on edge e  =  delay_e  +  drive_share * length_e / speed_e
                                    +  drag_m / speed of the edge before e
@@ -52,7 +52,8 @@ class TuningOptions:
     ``free_flow_period_s``: periods tuned on free-flow times, which have none;
     ``edge_weight``: how much each edge's own calibrated time weighs, per route driving it,
     against the routes' times where an edge cannot be driven in its own
-    (:func:`route_balanced_s`)."""
+    (:func:`route_balanced_s`); ``fastest_routes``: every trip is replayed on its fastest route
+    by the calibrated times as well, the route a taxi or duarouter takes on them."""
 
     max_rounds: int = 5
     min_gain: float = 0.02
@@ -63,6 +64,7 @@ class TuningOptions:
     max_trips: int = 2000
     free_flow_period_s: float = 1800.0
     edge_weight: float = 0.1
+    fastest_routes: bool = True
 
     def validated(self) -> TuningOptions:
         if self.max_rounds < 1:
@@ -326,7 +328,9 @@ def tune_period(
     result = PeriodTuning(config.begin_s, config.end_s, drive, delays)
     best = math.inf
     for k in range(options.max_rounds):
-        trips = replay(network, requests, traveltimes, config, drive, routes)
+        trips = replay(
+            network, requests, traveltimes, config, drive, routes, options.fastest_routes
+        )
         routes = trips.attrs["routes"]
         error = _mean_error_s(trips)
         table = replay_table(trips)
