@@ -412,6 +412,14 @@ def bench_replay(tmp: Path, methods=("asm", "ssm", "rsm"), modes=("meso", "micro
                     k: check[k] for k in ("simulated_vs_calibrated", "simulated_vs_recorded")
                 },
                 "plain_sumo_over_calibrated": check["simulated_over_calibrated"],
+                "fastest_routes": {
+                    k: last.get("fastest_routes", {}).get(k)
+                    for k in ("simulated_vs_calibrated", "simulated_over_calibrated")
+                },
+                "plain_sumo_fastest_routes": {
+                    k: check.get("fastest_routes", {}).get(k)
+                    for k in ("simulated_vs_calibrated", "simulated_over_calibrated")
+                },
                 "sumo_runs": report["sumo_runs"],
                 "wall_s": round(time.perf_counter() - clock, 1),
             }
@@ -441,7 +449,7 @@ def bench_replay_held_out(tmp: Path, method: str = "asm", modes=("meso", "micro"
         out = tmp / f"held-out-{method}-{mode}"
         out.mkdir(exist_ok=True)
         write_config_files(out, network, tuning, config, weights)
-        unseen = replay(network, requests[~half], times, config)
+        unseen = replay(network, requests[~half], times, config, fastest_too=True)
         checked = check_config(out / "calibrated.sumocfg", unseen, config.seed)
         row = {
             "method": method,
