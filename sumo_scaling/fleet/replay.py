@@ -1,7 +1,8 @@
 """Replay check: do SUMO's vehicles really drive at the calibrated travel times?
 
 The recorded trips of one period are driven as ordinary SUMO vehicles on their shortest-distance
-routes, each edge at the speed that drives it in ``drive_s`` (by default its calibrated time).
+routes (and, if asked, on their fastest routes by the period's edge times too), each edge at the
+speed that drives it in ``drive_s`` (by default its calibrated time).
 Their simulated times are compared with the calibrated path times (the same routes, the same edge
 times) and with the recorded durations; the time each vehicle spent on each edge of its route
 comes from SUMO's vehroute output with exit times (:class:`Traversals`).

@@ -155,14 +155,14 @@ def fit_delays(
 
 
 def edge_residuals_s(
-    n_edges: int, passages: Traversals, target_s: np.ndarray, shrink: float
+    n_edges: int, passages: Traversals, asked_s: np.ndarray, shrink: float
 ) -> np.ndarray:
-    """Each edge's mean seconds beyond its target over ``passages``, shrunk toward the median
+    """Each edge's mean seconds beyond ``asked_s`` over ``passages``, shrunk toward the median
     over edges by ``shrink`` passages (the median where none passed)."""
     if len(passages.edge) == 0:
         return np.zeros(n_edges)
     e = passages.edge
-    return _shrunk_edge_means(n_edges, e, passages.duration_s - target_s[e], shrink)
+    return _shrunk_edge_means(n_edges, e, passages.duration_s - asked_s[e], shrink)
 
 
 def _speed_cap_mps(network: Network, target_s: np.ndarray, options: TuningOptions) -> np.ndarray:
