@@ -90,13 +90,6 @@ def route_matrix(network: Network, routes, pos_m, arrival_m) -> sp.csr_matrix:
     return sp.csr_matrix((np.clip(share, 0.0, 1.0), (rows, cols)), shape=shape)
 
 
-def path_times_s(network: Network, routes, pos_m, arrival_m, edge_s: np.ndarray) -> np.ndarray:
-    """Time of each route on ``edge_s``, its first and last edge counted by the share driven
-    (NaN for an empty route)."""
-    times = route_matrix(network, routes, pos_m, arrival_m) @ edge_s
-    return np.where([bool(r) for r in routes], times, np.nan)
-
-
 def replay(
     network: Network,
     requests: pd.DataFrame,
@@ -117,7 +110,8 @@ def replay(
     and ``waiting_s`` (its time standing: signals, yielding, queues). Each edge is driven at the
     speed that takes ``drive_s`` (default: the calibrated times). The routes (found with
     findRoute unless given, one per row) are kept in ``attrs["routes"]`` for another replay of
-    the same trips, the edge passages in ``attrs["traversals"]``.
+    the same trips, their edge shares (:func:`route_matrix`) in ``attrs["route_matrix"]``, the
+    edge passages in ``attrs["traversals"]``.
     """
     import libsumo
 
@@ -171,6 +165,7 @@ def replay(
         rid = arrived.vehicle.str.removeprefix("replay:")
         simulated, waiting = dict(zip(rid, arrived.duration_s)), dict(zip(rid, arrived.waiting_s))
         traversals = read_traversals(vehroutes, network)
+    shares = route_matrix(network, routes, pos, arrival)
     trips = pd.DataFrame(
         {
             "request_id": sel.request_id,
@@ -181,12 +176,13 @@ def replay(
             "destination_pos_m": arrival,
             "route": [" ".join(r) for r in routes],
             "recorded_s": sel.recorded_duration_s.to_numpy(),
-            "calibrated_s": path_times_s(network, routes, pos, arrival, tt),
+            "calibrated_s": np.where([bool(r) for r in routes], shares @ tt, np.nan),
             "simulated_s": vehicle.map(simulated).to_numpy(float),
             "waiting_s": vehicle.map(waiting).to_numpy(float),
         }
     )
     trips.attrs["routes"] = routes
+    trips.attrs["route_matrix"] = shares
     trips.attrs["traversals"] = traversals
     return trips
 
@@ -211,7 +207,7 @@ def replay_table(trips: pd.DataFrame) -> dict:
     """Median and 95 % absolute error (s) between simulated, calibrated and recorded times, on
     the trips' shortest-distance routes; where some were driven on their fastest routes too,
     the same for those under ``fastest_routes``."""
-    kind = trips.route_kind if "route_kind" in trips else pd.Series("distance", trips.index)
+    kind = trips.route_kind
     out = _error_table(trips[kind == "distance"])
     if (kind == "fastest").any():
         out["fastest_routes"] = _error_table(trips[kind == "fastest"])

@@ -36,7 +36,7 @@ from ..core.clock import format_clock
 from ..core.errors import InputError
 from ..core.network import Network
 from ..core.weights import TravelTimes
-from .replay import Traversals, replay, replay_table, route_matrix
+from .replay import Traversals, replay, replay_table
 from .simulation import SimulationConfig
 
 
@@ -263,18 +263,6 @@ def drive_for_s(
     return network.length_m / speed
 
 
-def tuned_drive_s(
-    network: Network,
-    target_s: np.ndarray,
-    delays: EdgeDelays,
-    meso: bool,
-    options: TuningOptions,
-) -> np.ndarray:
-    """Seconds to drive each edge at so that SUMO takes ``target_s`` on it, edge by edge (a
-    period without replayed routes)."""
-    return drive_for_s(network, target_s, target_s, delays, meso, options)
-
-
 def expected_edge_s(network: Network, drive_s: np.ndarray, delays: EdgeDelays) -> np.ndarray:
     """The seconds the junction model expects SUMO to take on each edge driven at
     length / ``drive_s``."""
@@ -323,7 +311,7 @@ def tune_period(
     meso = config.meso
     target = traveltimes.at(config.begin_s, network)
     delays = EdgeDelays(np.zeros(network.n_edges), 0.0)
-    drive, routes, along = target.copy(), None, None
+    drive, routes = target.copy(), None
     terms: list[tuple[np.ndarray, ...]] = []
     result = PeriodTuning(config.begin_s, config.end_s, drive, delays)
     best = math.inf
@@ -346,8 +334,7 @@ def tune_period(
         if gain < options.min_gain or k + 1 == options.max_rounds:
             break
         passages: Traversals = trips.attrs["traversals"]
-        if along is None:
-            along = route_matrix(network, routes, trips.origin_pos_m, trips.destination_pos_m)
+        along = trips.attrs["route_matrix"]
         asked = expected_edge_s(network, drive, delays)
         end_s = trip_end_s(trips, along, asked, passages)
         if k == 0 or meso:
@@ -447,8 +434,7 @@ def tune_window(
             drive[i] = tuned[i].drive_s
         else:
             near = min(tuned, key=lambda j: (abs(j - i), j))
-            drive[i] = tuned_drive_s(
-                network, periods.traveltime_s[i], tuned[near].delays, meso, options
-            )
+            target = periods.traveltime_s[i]
+            drive[i] = drive_for_s(network, target, target, tuned[near].delays, meso, options)
     driving = TravelTimes(periods.name, periods.begin_s, periods.end_s, drive)
     return SpeedTuning(meso, driving, [tuned[i] for i in sorted(tuned)])
