@@ -10,6 +10,7 @@ import pytest
 from synthetic import geo_grid
 
 from sumo_scaling.cli import main
+from sumo_scaling.core.errors import InputError
 from sumo_scaling.core.network import load_network
 from sumo_scaling.core.weights import TravelTimes
 from sumo_scaling.fleet.replay import replay
@@ -204,3 +205,10 @@ def test_a_sumo_failure_mid_tuning_is_one_line_and_writes_nothing(
     assert "SUMO failed replaying" in err and "Departure speed" in err, err
     assert len(err.splitlines()) == 1
     assert not out.exists() and not list(tmp_path.glob(".cfg.*"))
+
+
+def test_tuning_options_name_the_bad_field():
+    with pytest.raises(InputError, match="edge_weight must be positive, got 0"):
+        TuningOptions(edge_weight=0.0).validated()
+    with pytest.raises(InputError, match="max_rounds must be at least 1"):
+        TuningOptions(max_rounds=0).validated()
