@@ -301,6 +301,8 @@ def test_config_validation():
         SimulationConfig(fleet=0).validated()
     with pytest.raises(InputError, match="begin"):
         replace(SimulationConfig(), begin_s=100.0, end_s=50.0).validated()
+    with pytest.raises(InputError, match="pickup_quantile"):
+        SimulationConfig(operator=OperatorParams(pickup_quantile=1.0)).validated()
 
 
 def _route_cost_s(net, traveltime_s, edges) -> float:
@@ -417,3 +419,45 @@ def test_simulate_defaults_to_the_requests_span_and_drain(midtown_net, root, tmp
     assert kpis["config"]["begin_s"] == 60 * (first // 60) == 21 * 3600 + 5 * 60
     assert last + 1800 <= kpis["config"]["end_s"] < last + 1800 + 60
     assert kpis["requests"] == len(requests) and kpis["assigned_at_end"] == 0
+
+
+def test_pickups_planned_before_a_slower_period_still_hold(setup, tmp_path):
+    net, requests, routes = setup
+    # free flow for the first 10 minutes, then 3x slower: pickups planned in the last ΔT_max
+    # before the change are driven after it
+    change = BEGIN + 600
+    path = write_weight_file(
+        tmp_path / "weights_step.xml",
+        "step",
+        net.edge_id,
+        np.array([BEGIN, change], float),
+        600.0,
+        np.array([1.0, 3.0])[:, None] * net.free_flow_time_s[None, :],
+    )
+    res = _run(
+        setup, tmp_path, "step", meso=True, traveltimes=TravelTimes.from_weight_file(path, net)
+    )
+    r = res.requests
+    before = r[(r.assigned_s >= change - OperatorParams().max_wait_s) & (r.assigned_s < change)]
+    assert len(before) >= 10 and before.assigned_busy.any()
+    assert res.kpis["late_cancelled"] <= 0.02 * r.assigned_s.notna().sum()
+    # the operator's plans are kept: pickups come by the planned time, give or take a junction
+    served = r[r.status == "served"]
+    assert (served.pickup_s <= served.planned_pickup_s + 30).mean() >= 0.95
+
+
+def test_pickups_are_planned_with_the_lateness_the_operator_sees(setup, tmp_path):
+    # SUMO drives every edge 1.3x slower than the operator plans; once it has seen its pickups
+    # come late, planning with the 95th percentile of that lateness keeps most pickups in time
+    net, requests, routes = setup
+    tt, slow = _uniform(net, 1.5, tmp_path), _uniform(net, 1.5 * 1.3, tmp_path)
+    late_share = {}
+    for q in (0.0, 0.95):
+        config = SimulationConfig(
+            fleet=40, begin_s=BEGIN, end_s=END, operator=OperatorParams(pickup_quantile=q)
+        )
+        r = simulate(net, requests, routes, config, tt, tmp_path / f"q{q}", driving=slow).requests
+        later = r[r.assigned_s >= BEGIN + 600]  # after the first pickups
+        assert len(later) >= 30
+        late_share[q] = (later.status == "late").mean()
+    assert late_share[0.95] < 0.25 < late_share[0.0]

@@ -147,3 +147,8 @@ class TravelTimes:
     def least(self, begin: float, end: float, network: Network) -> np.ndarray:
         """Every edge's least travel time in ``[begin, end)``."""
         return np.min([self.at(t, network) for t in [begin, *self.changes(begin, end)]], axis=0)
+
+    def most(self, begin: float, end: float, network: Network) -> np.ndarray:
+        """Every edge's greatest travel time in ``[begin, end]``."""
+        times = [begin, *self.changes(begin, end), end]
+        return np.max([self.at(t, network) for t in times], axis=0)

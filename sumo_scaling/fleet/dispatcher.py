@@ -4,6 +4,7 @@ to a busy taxi waits for it, and a request not picked up by its deadline is canc
 from __future__ import annotations
 
 import heapq
+from collections import deque
 
 import numpy as np
 import scipy.sparse as sp
@@ -11,6 +12,9 @@ import scipy.sparse as sp
 from .ledger import FleetState, RequestLedger, RequestState
 from .operator import FleetController
 from .sumo import SumoTaxis
+
+#: Recent pickups whose lateness against plan sets the planning margin, and the fewest that do.
+PICKUPS_KEPT, PICKUPS_NEEDED = 200, 20
 
 
 class Dispatcher:
@@ -29,6 +33,8 @@ class Dispatcher:
         self.route = route_matrix
         self.cfg = config
         self.deadlines: list[tuple[float, str]] = []
+        self.en_route: dict[str, float] = {}  # dispatched person -> planned pickup
+        self.lateness_s: deque[float] = deque(maxlen=PICKUPS_KEPT)  # actual - planned pickup
 
     def refresh(self, now: float) -> dict[str, int]:
         """Sync open reservations and idle taxis with SUMO; returns state per open person."""
@@ -55,7 +61,23 @@ class Dispatcher:
             fleet.free_pos[i] = min(
                 libsumo.vehicle.getLanePosition(vid), self.ctl.network.length_m[fleet.free_edge[i]]
             )
+        self._track_busy(now)
         return state
+
+    def _track_busy(self, now: float) -> None:
+        """When each taxi serving one person will be free: its route ahead in SUMO at the
+        operator's edge times, and the stops left."""
+        fleet, cfg = self.fleet, self.cfg
+        for v, q in enumerate(fleet.queue):
+            if len(q) != 1 or v in fleet.deferred or fleet.gone[v]:
+                continue
+            ahead = self.sumo.route_ahead(fleet.ids[v])
+            if ahead is None:
+                continue
+            stops_s = cfg.dropoff_duration_s + (
+                0.0 if self.sumo.riding(q[0]) else cfg.pickup_duration_s
+            )
+            fleet.free_s[v] = now + self.ctl.route_time_s(*ahead) + stops_s
 
     def batch(self, now: float, new: list[int]) -> None:
         """Assign the batch's waiting requests ``new`` (ledger rows); the rest are rejected."""
@@ -71,7 +93,7 @@ class Dispatcher:
         if waiting and len(avail):
             rows = np.array(waiting)
             max_wait_s = self.cfg.operator.max_wait_s
-            budget = req.request_time_s.to_numpy()[rows] + max_wait_s - now
+            budget = req.request_time_s.to_numpy()[rows] + max_wait_s - now - self.margin_s()
             result = self.ctl.assign(
                 req.origin.to_numpy()[rows],
                 req.origin_pos_m.to_numpy()[rows],
@@ -92,10 +114,12 @@ class Dispatcher:
                     if busy:
                         fleet.deferred[v] = pid
                     assigned.add(i)
-                    ledger.assign(i, fleet.ids[v])
-                    start = max(now, fleet.free_s[v])
-                    fleet.free_s[v] = start + result.pickup_s[k] + od_s[k]
-                    fleet.free_s[v] += self.cfg.pickup_duration_s + self.cfg.dropoff_duration_s
+                    pickup_at = max(now, fleet.free_s[v]) + result.pickup_s[k]
+                    dropoff_at = pickup_at + self.cfg.pickup_duration_s + od_s[k]
+                    ledger.assign(i, fleet.ids[v], now, pickup_at, dropoff_at, busy)
+                    if not busy:
+                        self.en_route[pid] = pickup_at
+                    fleet.free_s[v] = dropoff_at + self.cfg.dropoff_duration_s
                     fleet.free_edge[v], fleet.free_pos[v] = ledger.dest[pid]
                     deadline = req.request_time_s.iat[i] + max_wait_s
                     heapq.heappush(self.deadlines, (deadline, pid))
@@ -103,6 +127,25 @@ class Dispatcher:
             if i not in assigned:
                 ledger.status[i] = RequestState.REJECTED
                 self.sumo.remove_person(ledger.pid(i))
+
+    def margin_s(self) -> float:
+        """Seconds a pickup is planned ahead of its deadline: the ``pickup_quantile`` of how
+        late the recent pickups came against plan (0 until enough of them)."""
+        q = self.cfg.operator.pickup_quantile
+        if q == 0 or len(self.lateness_s) < PICKUPS_NEEDED:
+            return 0.0
+        return max(float(np.quantile(np.fromiter(self.lateness_s, float), q)), 0.0)
+
+    def watch_pickups(self, now: float) -> None:
+        """Record how late against plan each dispatched pickup comes."""
+        ledger = self.ledger
+        for pid, planned in list(self.en_route.items()):
+            riding = self.sumo.riding(pid)
+            if riding is False and ledger.status[ledger.row_of[pid]] == RequestState.ASSIGNED:
+                continue
+            if riding:
+                self.lateness_s.append(now - planned)
+            del self.en_route[pid]
 
     def _dispatch(self, v: int, pid: str) -> bool:
         vid = self.fleet.ids[v]
@@ -125,7 +168,9 @@ class Dispatcher:
             if fleet.ids[v] not in idle:
                 continue
             del fleet.deferred[v]
-            if not self._dispatch(v, pid):
+            if self._dispatch(v, pid):
+                self.en_route[pid] = self.ledger.planned_pickup_s[self.ledger.row_of[pid]]
+            else:
                 self.ledger.unassign(self.ledger.row_of[pid], RequestState.REJECTED)
                 self._cancel(v, pid)
 
@@ -152,6 +197,8 @@ class Dispatcher:
                 ledger.status[i] = RequestState.STRANDED
                 continue
             ledger.status[i] = RequestState.LATE
+            if self.en_route.pop(pid, None) is not None:  # at least this late
+                self.lateness_s.append(now - ledger.planned_pickup_s[i])
             # SUMO drops the cancelled stops and keeps the taxi's other customers
             self._cancel(v, pid)
             # no customer left in SUMO (at most a deferred request): park it in micro

@@ -59,6 +59,10 @@ def request_table(ledger: RequestLedger, rides: pd.DataFrame, network: Network) 
     status = np.where(status == "pending", RequestState.NOT_REQUESTED_BEFORE_END.value, status)
     table["status"] = status.astype(str)
     table["vehicle"] = ledger.vehicle.astype(str)
+    table["assigned_s"] = ledger.assigned_s
+    table["planned_pickup_s"] = ledger.planned_pickup_s
+    table["planned_dropoff_s"] = ledger.planned_dropoff_s
+    table["assigned_busy"] = ledger.assigned_busy
     for col in ("wait_s", "pickup_s", "dropoff_s", "ride_m"):
         table[col] = np.where(picked, r[col].to_numpy(float), np.nan)
     return table

@@ -34,6 +34,10 @@ class RequestLedger:
         n = len(requests)
         self.status = np.array([RequestState.PENDING] * n, dtype=object)
         self.vehicle = np.array([""] * n, dtype=object)
+        self.assigned_s = np.full(n, np.nan)
+        self.planned_pickup_s = np.full(n, np.nan)  # when the operator expected the pickup
+        self.planned_dropoff_s = np.full(n, np.nan)
+        self.assigned_busy = np.zeros(n, bool)  # assigned to a taxi still serving a customer
         self.row_of = {r: i for i, r in enumerate(requests.request_id)}
         self.dest: dict[str, tuple[int, float]] = {}  # person (requests and placeholders)
         self.next_row = 0
@@ -63,13 +67,21 @@ class RequestLedger:
             added.append(i)
         return added
 
-    def assign(self, i: int, vehicle: str) -> None:
+    def assign(
+        self, i: int, vehicle: str, now: float, pickup_s: float, dropoff_s: float, busy: bool
+    ) -> None:
+        """Request ``i`` goes to ``vehicle`` at ``now``, to be picked up at ``pickup_s`` and
+        dropped off at ``dropoff_s``; ``busy``: the taxi has a customer to serve first."""
         self.status[i] = RequestState.ASSIGNED
         self.vehicle[i] = vehicle
+        self.assigned_s[i], self.assigned_busy[i] = now, busy
+        self.planned_pickup_s[i], self.planned_dropoff_s[i] = pickup_s, dropoff_s
 
     def unassign(self, i: int, state: RequestState) -> None:
         self.status[i] = state
         self.vehicle[i] = ""
+        self.assigned_s[i] = self.planned_pickup_s[i] = self.planned_dropoff_s[i] = np.nan
+        self.assigned_busy[i] = False
 
 
 class FleetState:

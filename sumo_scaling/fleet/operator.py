@@ -32,10 +32,16 @@ MAX_CANDIDATES = 30
 
 @dataclass(frozen=True)
 class OperatorParams:
-    """The paper's operator (money in $, distances in km)."""
+    """The paper's operator (money in $, distances in km).
+
+    ``pickup_quantile``: a pickup is planned only if it comes by its deadline even when it runs
+    as late against plan as this quantile of the operator's recent pickups (0: plans as if
+    exact, as in the paper's own simulator).
+    """
 
     batch_s: float = 30.0
     max_wait_s: float = 360.0
+    pickup_quantile: float = 0.95
     rebalance_s: float = 1800.0
     fare_per_request: float = 0.5
     fare_per_km: float = 0.5
@@ -146,6 +152,16 @@ class FleetController:
         w = np.maximum(self._arc_len * pace[self._arc_to], 1e-3)
         self._reverse = net.edge_graph(w, reverse=True)
         self._forward = self._reverse.T.tocsr()
+
+    def route_time_s(self, edges: np.ndarray, pos_m: float, end_pos_m: float) -> float:
+        """Seconds to drive ``edges`` (rows, in order, with the junctions between them) from
+        ``pos_m`` on the first to ``end_pos_m`` on the last, at the current period's times."""
+        length, tt = self.network.length_m, self.traveltime_s
+        pace = tt[edges] / length[edges]
+        total = tt[edges].sum() + (self._arc_via_m(edges[:-1], edges[1:]) * pace[1:]).sum()
+        start = min(max(pos_m, 0.0), length[edges[0]])
+        end = min(max(end_pos_m, 0.0), length[edges[-1]])
+        return float(max(total - start * pace[0] - (length[edges[-1]] - end) * pace[-1], 0.0))
 
     def _arc_via_m(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         key = a * self.network.n_edges + b

@@ -4,7 +4,8 @@ Requests become SUMO persons with a taxi ride at their request time; taxis use t
 dispatch algorithm, so only the operator (:mod:`.dispatcher`, :mod:`.rebalancer`) assigns them.
 At every period of the travel times, each edge's time is set for routing
 (``edge.adaptTraveltime``, and in the rerouting engine that taxis route with) and its speed so that
-vehicles also drive at it (``edge.setMaxSpeed``).
+vehicles also drive at it (``edge.setMaxSpeed``). The operator plans each edge at its slowest
+time within ΔT_max ahead, the horizon of a pickup.
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ class SimulationConfig:
         op = self.operator
         if not (op.batch_s >= 1 and op.max_wait_s > 0 and op.rebalance_s > 0):
             raise InputError("batch_s must be at least 1 s, max_wait_s and rebalance_s positive")
+        if not 0 <= op.pickup_quantile < 1:
+            raise InputError(f"pickup_quantile must be in [0, 1), got {op.pickup_quantile}")
         if not (self.speed_correction > 0 and self.cell_m > 0 and self.meso_segment_m > 0):
             raise InputError("speed_correction, cell_m and meso_segment_m must be positive")
         validate_signals(self.signals)
@@ -211,11 +214,15 @@ def _drive(network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalan
     import libsumo
 
     begin, end, batch_s = config.begin_s, config.end_s, config.operator.batch_s
-    changes = set(traveltimes.changes(begin, end))
+    horizon_s = config.operator.max_wait_s
+    period_changes = traveltimes.changes(begin, end)
+    # a pickup planned within ΔT_max of a change may be driven after it
+    plan_changes = set(period_changes) | {c - horizon_s for c in period_changes}
+    changes = set(period_changes)
     if driving is not None:
         changes |= set(driving.changes(begin, end))
     tt = traveltimes.at(begin, network)
-    ctl.set_traveltimes(tt)
+    ctl.set_traveltimes(traveltimes.most(begin, begin + horizon_s, network))
     apply_traveltimes(network, tt, _drive_s(begin, tt, driving, config.speed_correction))
     new = dispatcher.ledger.release(begin + batch_s, sumo, ctl.served_edge, config.meso)
     next_batch, next_rebalance = begin + batch_s, begin + config.operator.rebalance_s
@@ -225,13 +232,15 @@ def _drive(network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalan
         libsumo.simulationStep(t)
         bar.update(1)
         # the first step inserted the taxis and started SUMO's router: its times now
+        if t in plan_changes:
+            ctl.set_traveltimes(traveltimes.most(t, t + horizon_s, network))
         if t in changes or t == begin + 1.0:
             tt = traveltimes.at(t, network)
-            ctl.set_traveltimes(tt)
             router = sumo.router_vehicle(dispatcher.fleet.ids)
             drive_s = _drive_s(t, tt, driving, config.speed_correction)
             apply_traveltimes(network, tt, drive_s, router)
         rebalancer.dispatch()
+        dispatcher.watch_pickups(t)
         dispatcher.check_deadlines(t)
         if rebalancer.active:
             rebalancer.track()

@@ -188,6 +188,7 @@ class SumoTaxis:
     def __init__(self, network: Network, errors: ErrorLog):
         self.net, self.errors = network, errors
         self.reservation: dict[str, str] = {}  # person -> reservation id
+        self._routes: dict[str, tuple[tuple, np.ndarray]] = {}  # vehicle -> (route, edge rows)
 
     def insert_fleet(
         self, ctl: FleetController, fleet: int, meso: bool, seed: int
@@ -290,6 +291,37 @@ class SumoTaxis:
             return libsumo.person.getVehicle(pid) != ""
         except libsumo.TraCIException:
             return None
+
+    def route_ahead(self, vid: str) -> tuple[np.ndarray, float, float] | None:
+        """The edges taxi ``vid`` still drives up to its last stop (rows, from its current
+        edge), its position on the first and the last stop's position on the last; None where
+        SUMO shows no stop ahead or the taxi is not on a normal edge of its route."""
+        import libsumo
+
+        try:
+            stops = libsumo.vehicle.getStops(vid)
+            k = libsumo.vehicle.getRouteIndex(vid)
+            if not stops or k < 0 or libsumo.vehicle.getRoadID(vid).startswith(":"):
+                return None
+            route = self._route_rows(vid)[k:]
+            pos = libsumo.vehicle.getLanePosition(vid)
+            last = self.net.index([libsumo.lane.getEdgeID(stops[-1].lane)])[0]
+        except (libsumo.TraCIException, KeyError):
+            return None
+        at = np.flatnonzero(route == last)
+        if len(at) == 0:
+            return None
+        return route[: at[-1] + 1], pos, float(stops[-1].endPos)
+
+    def _route_rows(self, vid: str) -> np.ndarray:
+        """Edge rows of a vehicle's route, looked up again only when SUMO changed it."""
+        import libsumo
+
+        route = libsumo.vehicle.getRoute(vid)
+        cached = self._routes.get(vid)
+        if cached is None or cached[0] != route:
+            cached = self._routes[vid] = (route, self.net.index(route))
+        return cached[1]
 
     @staticmethod
     def exists(vid: str) -> bool:
