@@ -245,7 +245,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     from .core.weights import TravelTimes
     from .fleet.requests import build_requests, request_span
     from .fleet.simulation import simulate
-    from .fleet.sweep import tuned_driving
+    from .fleet.sweep import replay_margin_s, tuned_driving
 
     progress = not args.quiet
     begin, end = _window(args)
@@ -283,6 +283,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     out, driving = Path(args.out), None
     if correction is None:
         driving, report = tuned_driving(net, requests, tt, config)
+        config = replace(config, first_margin_s=replay_margin_s(report))
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "replay.json", json.dumps(report, indent=2) + "\n")
         print(_replay_line(report))

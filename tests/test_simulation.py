@@ -303,6 +303,8 @@ def test_config_validation():
         replace(SimulationConfig(), begin_s=100.0, end_s=50.0).validated()
     with pytest.raises(InputError, match="pickup_quantile"):
         SimulationConfig(operator=OperatorParams(pickup_quantile=1.0)).validated()
+    with pytest.raises(InputError, match="first_margin_s"):
+        SimulationConfig(first_margin_s=-1.0).validated()
 
 
 def _route_cost_s(net, traveltime_s, edges) -> float:

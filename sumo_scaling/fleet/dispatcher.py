@@ -93,7 +93,7 @@ class Dispatcher:
         if waiting and len(avail):
             rows = np.array(waiting)
             max_wait_s = self.cfg.operator.max_wait_s
-            budget = req.request_time_s.to_numpy()[rows] + max_wait_s - now - self.margin_s()
+            budget = req.request_time_s.to_numpy()[rows] + max_wait_s - now - self.margin_s(now)
             result = self.ctl.assign(
                 req.origin.to_numpy()[rows],
                 req.origin_pos_m.to_numpy()[rows],
@@ -128,13 +128,18 @@ class Dispatcher:
                 ledger.status[i] = RequestState.REJECTED
                 self.sumo.remove_person(ledger.pid(i))
 
-    def margin_s(self) -> float:
+    def margin_s(self, now: float) -> float:
         """Seconds a pickup is planned ahead of its deadline: the ``pickup_quantile`` of how
-        late the recent pickups came against plan (0 until enough of them)."""
+        late the recent pickups came against plan, those still to come counted with the
+        lateness they have reached (``first_margin_s`` until enough of them)."""
         q = self.cfg.operator.pickup_quantile
-        if q == 0 or len(self.lateness_s) < PICKUPS_NEEDED:
+        overdue = [now - t for t in self.en_route.values() if t < now]
+        seen = np.fromiter(self.lateness_s, float)
+        if q == 0:
             return 0.0
-        return max(float(np.quantile(np.fromiter(self.lateness_s, float), q)), 0.0)
+        if len(seen) + len(overdue) < PICKUPS_NEEDED:
+            return self.cfg.first_margin_s
+        return max(float(np.quantile(np.concatenate([seen, overdue]), q)), 0.0)
 
     def watch_pickups(self, now: float) -> None:
         """Record how late against plan each dispatched pickup comes."""

@@ -52,7 +52,9 @@ class SimulationConfig:
     programs of micro (:mod:`.signals`); ``driver_sigma``: Krauss's driver imperfection (0: no
     random slowing, which the calibrated times do not hold either); ``speed_correction``: factor
     on every edge speed where no tuned driving times are given; ``max_open_per_vehicle``:
-    requests a taxi may hold (one deferred while busy); ``drain_s``: time after the last request
+    requests a taxi may hold (one deferred while busy); ``first_margin_s``: how far ahead of its
+    deadline a pickup is planned until the operator has seen enough pickups to learn that margin
+    (``operator.pickup_quantile``); ``drain_s``: time after the last request
     of a run whose end is not given.
     """
 
@@ -71,6 +73,7 @@ class SimulationConfig:
     dropoff_duration_s: float = 0.0
     speed_correction: float = 1.0
     max_open_per_vehicle: int = 2
+    first_margin_s: float = 0.0
     drain_s: float = 1800.0
 
     def validated(self) -> SimulationConfig:
@@ -90,8 +93,8 @@ class SimulationConfig:
             raise InputError(f"driver_sigma must be between 0 and 1, got {self.driver_sigma}")
         if self.max_open_per_vehicle < 1:
             raise InputError("max_open_per_vehicle must be at least 1")
-        if not self.drain_s >= 0:
-            raise InputError(f"drain_s must be non-negative, got {self.drain_s}")
+        if not (self.drain_s >= 0 and self.first_margin_s >= 0):
+            raise InputError("drain_s and first_margin_s must be non-negative")
         if self.zones:
             load_zones(self.zones)  # a clear error now rather than once SUMO runs
         return self

@@ -35,6 +35,12 @@ def tuned_driving(
     return tuning.driving, tuning.report()
 
 
+def replay_margin_s(report: dict) -> float:
+    """The 95th percentile of how far a tuning's replayed trips come from their calibrated times
+    (its report's last round): the first pickup margin of runs on those speeds."""
+    return float(report["rounds"][-1]["simulated_vs_calibrated"]["p95_s"])
+
+
 @dataclass(frozen=True)
 class SweepRun:
     """One run of a sweep: a network's edge times, the config (fleet size, ...) and, if tuned,
@@ -115,6 +121,7 @@ def run_sweep(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     replays, driving = [], {tt.name: None for tt in traveltimes}
+    margin = {tt.name: base.first_margin_s for tt in traveltimes}
     with ExitStack() as stack:
         client = stack.enter_context(connect(cluster)) if cluster else None
         inputs = SweepInputs(network, requests, route_matrix)
@@ -123,10 +130,14 @@ def run_sweep(
         if tune_speeds:
             tuned = _each(client, _tune, list(traveltimes), {"base": base, "inputs": inputs})
             for tt, (drive, report) in zip(traveltimes, tuned):
-                driving[tt.name] = drive
+                driving[tt.name], margin[tt.name] = drive, replay_margin_s(report)
                 replays.append(report)
         runs = [
-            SweepRun(tt, replace(base, fleet=int(fleet)), driving[tt.name])
+            SweepRun(
+                tt,
+                replace(base, fleet=int(fleet), first_margin_s=margin[tt.name]),
+                driving[tt.name],
+            )
             for tt in traveltimes
             for fleet in fleets
         ]
