@@ -4,17 +4,14 @@ to a busy taxi waits for it, and a request not picked up by its deadline is canc
 from __future__ import annotations
 
 import heapq
-from collections import deque
 
 import numpy as np
 import scipy.sparse as sp
 
+from .lateness import PickupLateness
 from .ledger import FleetState, RequestLedger, RequestState
 from .operator import FleetController
 from .sumo import SumoTaxis
-
-#: Recent pickups whose lateness against plan sets the planning margin, and the fewest that do.
-PICKUPS_KEPT, PICKUPS_NEEDED = 200, 20
 
 
 class Dispatcher:
@@ -33,8 +30,7 @@ class Dispatcher:
         self.route = route_matrix
         self.cfg = config
         self.deadlines: list[tuple[float, str]] = []
-        self.en_route: dict[str, float] = {}  # dispatched person -> planned pickup
-        self.lateness_s: deque[float] = deque(maxlen=PICKUPS_KEPT)  # actual - planned pickup
+        self.lateness = PickupLateness(config.operator.pickup_quantile, config.first_margin_s)
 
     def refresh(self, now: float) -> dict[str, int]:
         """Sync open reservations and idle taxis with SUMO; returns state per open person."""
@@ -93,7 +89,9 @@ class Dispatcher:
         if waiting and len(avail):
             rows = np.array(waiting)
             max_wait_s = self.cfg.operator.max_wait_s
-            budget = req.request_time_s.to_numpy()[rows] + max_wait_s - now - self.margin_s(now)
+            budget = (
+                req.request_time_s.to_numpy()[rows] + max_wait_s - now - self.lateness.margin_s(now)
+            )
             result = self.ctl.assign(
                 req.origin.to_numpy()[rows],
                 req.origin_pos_m.to_numpy()[rows],
@@ -118,7 +116,7 @@ class Dispatcher:
                     dropoff_at = pickup_at + self.cfg.pickup_duration_s + od_s[k]
                     ledger.assign(i, fleet.ids[v], now, pickup_at, dropoff_at, busy)
                     if not busy:
-                        self.en_route[pid] = pickup_at
+                        self.lateness.expect(pid, pickup_at)
                     fleet.free_s[v] = dropoff_at + self.cfg.dropoff_duration_s
                     fleet.free_edge[v], fleet.free_pos[v] = ledger.dest[pid]
                     deadline = req.request_time_s.iat[i] + max_wait_s
@@ -128,29 +126,15 @@ class Dispatcher:
                 ledger.status[i] = RequestState.REJECTED
                 self.sumo.remove_person(ledger.pid(i))
 
-    def margin_s(self, now: float) -> float:
-        """Seconds a pickup is planned ahead of its deadline: the ``pickup_quantile`` of how
-        late the recent pickups came against plan, those still to come counted with the
-        lateness they have reached (``first_margin_s`` until enough of them)."""
-        q = self.cfg.operator.pickup_quantile
-        overdue = [now - t for t in self.en_route.values() if t < now]
-        seen = np.fromiter(self.lateness_s, float)
-        if q == 0:
-            return 0.0
-        if len(seen) + len(overdue) < PICKUPS_NEEDED:
-            return self.cfg.first_margin_s
-        return max(float(np.quantile(np.concatenate([seen, overdue]), q)), 0.0)
-
     def watch_pickups(self, now: float) -> None:
         """Record how late against plan each dispatched pickup comes."""
         ledger = self.ledger
-        for pid, planned in list(self.en_route.items()):
+        for pid in list(self.lateness.planned_s):
             riding = self.sumo.riding(pid)
-            if riding is False and ledger.status[ledger.row_of[pid]] == RequestState.ASSIGNED:
-                continue
             if riding:
-                self.lateness_s.append(now - planned)
-            del self.en_route[pid]
+                self.lateness.record(pid, now)
+            elif riding is None or ledger.status[ledger.row_of[pid]] != RequestState.ASSIGNED:
+                self.lateness.forget(pid)
 
     def _dispatch(self, v: int, pid: str) -> bool:
         vid = self.fleet.ids[v]
@@ -174,7 +158,7 @@ class Dispatcher:
                 continue
             del fleet.deferred[v]
             if self._dispatch(v, pid):
-                self.en_route[pid] = self.ledger.planned_pickup_s[self.ledger.row_of[pid]]
+                self.lateness.expect(pid, self.ledger.planned_pickup_s[self.ledger.row_of[pid]])
             else:
                 self.ledger.unassign(self.ledger.row_of[pid], RequestState.REJECTED)
                 self._cancel(v, pid)
@@ -202,8 +186,7 @@ class Dispatcher:
                 ledger.status[i] = RequestState.STRANDED
                 continue
             ledger.status[i] = RequestState.LATE
-            if self.en_route.pop(pid, None) is not None:  # at least this late
-                self.lateness_s.append(now - ledger.planned_pickup_s[i])
+            self.lateness.record(pid, now)  # at least this late
             # SUMO drops the cancelled stops and keeps the taxi's other customers
             self._cancel(v, pid)
             # no customer left in SUMO (at most a deferred request): park it in micro
