@@ -234,9 +234,9 @@ def _drive(network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalan
         t += 1.0
         libsumo.simulationStep(t)
         bar.update(1)
-        # the first step inserted the taxis and started SUMO's router: its times now
         if t in plan_changes:
             ctl.set_traveltimes(traveltimes.most(t, t + horizon_s, network))
+        # the first step inserted the taxis and started SUMO's router: its times now
         if t in changes or t == begin + 1.0:
             tt = traveltimes.at(t, network)
             router = sumo.router_vehicle(dispatcher.fleet.ids)
