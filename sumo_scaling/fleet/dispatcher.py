@@ -13,6 +13,9 @@ from .ledger import FleetState, RequestLedger, RequestState
 from .operator import FleetController
 from .sumo import SumoTaxis
 
+#: How early before its planned time a pickup is first looked for.
+EARLY_S = 60.0
+
 
 class Dispatcher:
     """Batch assignment, deferred dispatch and pickup deadlines (ΔT_max)."""
@@ -61,19 +64,25 @@ class Dispatcher:
         return state
 
     def _track_busy(self, now: float) -> None:
-        """When each taxi serving one person will be free: its route ahead in SUMO at the
-        operator's edge times, and the stops left."""
+        """When each taxi serving one person will be free: its route ahead in SUMO to the
+        drop-off, at the operator's edge times, and the stops left."""
         fleet, cfg = self.fleet, self.cfg
+        taxis, routes, pos, end, stops = [], [], [], [], []
         for v, q in enumerate(fleet.queue):
             if len(q) != 1 or v in fleet.deferred or fleet.gone[v]:
                 continue
-            ahead = self.sumo.route_ahead(fleet.ids[v])
+            dest, dest_pos = self.ledger.dest[q[0]]
+            ahead = self.sumo.route_ahead(fleet.ids[v], dest)
             if ahead is None:
                 continue
-            stops_s = cfg.dropoff_duration_s + (
-                0.0 if self.sumo.riding(q[0]) else cfg.pickup_duration_s
-            )
-            fleet.free_s[v] = now + self.ctl.route_time_s(*ahead) + stops_s
+            taxis.append(v)
+            routes.append(ahead[0])
+            pos.append(ahead[1])
+            end.append(dest_pos)
+            riding = self.sumo.riding(q[0])
+            stops.append(cfg.dropoff_duration_s + (0.0 if riding else cfg.pickup_duration_s))
+        drive_s = self.ctl.route_times_s(routes, np.array(pos), np.array(end))
+        fleet.free_s[taxis] = now + drive_s + np.array(stops)
 
     def batch(self, now: float, new: list[int]) -> None:
         """Assign the batch's waiting requests ``new`` (ledger rows); the rest are rejected."""
@@ -127,9 +136,10 @@ class Dispatcher:
                 self.sumo.remove_person(ledger.pid(i))
 
     def watch_pickups(self, now: float) -> None:
-        """Record how late against plan each dispatched pickup comes."""
+        """Record how late against plan each dispatched pickup comes (one earlier than a
+        minute before its planned time counts as a minute early)."""
         ledger = self.ledger
-        for pid in list(self.lateness.planned_s):
+        for pid in self.lateness.due(now + EARLY_S):
             riding = self.sumo.riding(pid)
             if riding:
                 self.lateness.record(pid, now)

@@ -32,6 +32,10 @@ class PickupLateness:
         if pid in self.planned_s:
             self._seen_s.append(now - self.planned_s.pop(pid))
 
+    def due(self, by_s: float) -> list[str]:
+        """The persons whose pickup was planned by ``by_s``."""
+        return [p for p, t in self.planned_s.items() if t <= by_s]
+
     def forget(self, pid: str) -> None:
         self.planned_s.pop(pid, None)
 

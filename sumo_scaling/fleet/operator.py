@@ -153,15 +153,27 @@ class FleetController:
         self._reverse = net.edge_graph(w, reverse=True)
         self._forward = self._reverse.T.tocsr()
 
-    def route_time_s(self, edges: np.ndarray, pos_m: float, end_pos_m: float) -> float:
-        """Seconds to drive ``edges`` (rows, in order, with the junctions between them) from
-        ``pos_m`` on the first to ``end_pos_m`` on the last, at the current period's times."""
+    def route_times_s(
+        self, routes: Sequence[np.ndarray], pos_m: np.ndarray, end_pos_m: np.ndarray
+    ) -> np.ndarray:
+        """Seconds to drive each route (edge rows, in order, with the junctions between them)
+        from ``pos_m`` on its first edge to ``end_pos_m`` on its last, at the current times."""
         length, tt = self.network.length_m, self.traveltime_s
+        if len(routes) == 0:
+            return np.zeros(0)
+        n = np.array([len(r) for r in routes])
+        first = np.r_[0, np.cumsum(n)[:-1]]
+        last = first + n - 1
+        edges = np.concatenate(routes)
         pace = tt[edges] / length[edges]
-        total = tt[edges].sum() + (self._arc_via_m(edges[:-1], edges[1:]) * pace[1:]).sum()
-        start = min(max(pos_m, 0.0), length[edges[0]])
-        end = min(max(end_pos_m, 0.0), length[edges[-1]])
-        return float(max(total - start * pace[0] - (length[edges[-1]] - end) * pace[-1], 0.0))
+        cost = tt[edges].copy()
+        cost[1:] += self._arc_via_m(edges[:-1], edges[1:]) * pace[1:]
+        cost[first] = tt[edges[first]]  # no junction before a route's first edge
+        start = np.clip(pos_m, 0.0, length[edges[first]])
+        end = np.clip(end_pos_m, 0.0, length[edges[last]])
+        total = np.add.reduceat(cost, first)
+        total -= start * pace[first] + (length[edges[last]] - end) * pace[last]
+        return np.maximum(total, 0.0)
 
     def _arc_via_m(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         key = a * self.network.n_edges + b

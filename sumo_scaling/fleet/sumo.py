@@ -292,26 +292,22 @@ class SumoTaxis:
         except libsumo.TraCIException:
             return None
 
-    def route_ahead(self, vid: str) -> tuple[np.ndarray, float, float] | None:
-        """The edges taxi ``vid`` still drives up to its last stop (rows, from its current
-        edge), its position on the first and the last stop's position on the last; None where
-        SUMO shows no stop ahead or the taxi is not on a normal edge of its route."""
+    def route_ahead(self, vid: str, to: int) -> tuple[np.ndarray, float] | None:
+        """The edges taxi ``vid`` still drives up to edge ``to`` (rows, from its current edge,
+        to the last time its route passes ``to``) and its position on the first; None where it
+        is not on a normal edge of its route or its route does not pass ``to``."""
         import libsumo
 
         try:
-            stops = libsumo.vehicle.getStops(vid)
             k = libsumo.vehicle.getRouteIndex(vid)
-            if not stops or k < 0 or libsumo.vehicle.getRoadID(vid).startswith(":"):
+            if k < 0 or libsumo.vehicle.getRoadID(vid).startswith(":"):
                 return None
             route = self._route_rows(vid)[k:]
             pos = libsumo.vehicle.getLanePosition(vid)
-            last = self.net.index([libsumo.lane.getEdgeID(stops[-1].lane)])[0]
         except (libsumo.TraCIException, KeyError):
             return None
-        at = np.flatnonzero(route == last)
-        if len(at) == 0:
-            return None
-        return route[: at[-1] + 1], pos, float(stops[-1].endPos)
+        at = np.flatnonzero(route == to)
+        return (route[: at[-1] + 1], pos) if len(at) else None
 
     def _route_rows(self, vid: str) -> np.ndarray:
         """Edge rows of a vehicle's route, looked up again only when SUMO changed it."""
