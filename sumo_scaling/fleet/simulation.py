@@ -220,7 +220,7 @@ def _drive(network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalan
     horizon_s = config.operator.max_wait_s
     period_changes = traveltimes.changes(begin, end)
     # a pickup planned within ΔT_max of a change may be driven after it
-    plan_changes = set(period_changes) | {c - horizon_s for c in period_changes}
+    plan_changes = sorted({c for p in period_changes for c in (p, p - horizon_s) if c > begin})
     changes = set(period_changes)
     if driving is not None:
         changes |= set(driving.changes(begin, end))
@@ -234,7 +234,8 @@ def _drive(network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalan
         t += 1.0
         libsumo.simulationStep(t)
         bar.update(1)
-        if t in plan_changes:
+        if plan_changes and t >= plan_changes[0]:  # reached, or stepped past
+            plan_changes = [c for c in plan_changes if c > t]
             ctl.set_traveltimes(traveltimes.most(t, t + horizon_s, network))
         # the first step inserted the taxis and started SUMO's router: its times now
         if t in changes or t == begin + 1.0:
