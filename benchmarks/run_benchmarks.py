@@ -7,6 +7,8 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
 - ``fit``: fit time per period against trip count, per method and solver (the busiest period of
   the synthetic weekday below, its first n trips);
 - ``fit_periods``: SSM's and RSM's fit time on each real period of the March weekday scenario;
+- ``rsm_choice``: RSM's held-out accuracy and fit time on both shipped scenarios, by default, with
+  λ and δ chosen per period, and with squares and λ chosen per period;
 - ``dense_period``: fit time per method on one dense period (70,000 trips drawn from the weekday
   08:00-08:30 trips with 150 m jitter, most with an origin-destination pair of their own);
 - ``paper``, ``month``, ``month_cluster``: synthetic weekdays (150 m jitter) end to end, all four
@@ -66,6 +68,7 @@ from sumo_scaling.fleet.demand import resample_trips, write_trips_csv  # noqa: E
 NET_DIR = ROOT / "nets" / "manhattan"
 BOUNDARY = NET_DIR / "manhattan-boundary.geojson"
 MARCH = ROOT / "scenarios" / "data" / "yellow_tripdata_2016-03_sample.csv.gz"
+JUNE = ROOT / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
 
 
 def _day_file(tmp: Path, n: int) -> Path:
@@ -219,6 +222,42 @@ def bench_fit_periods(net) -> dict:
         },
     }
     print("fit_periods", out, flush=True)
+    return out
+
+
+def bench_rsm_choice(net) -> list[dict]:
+    """RSM's held-out accuracy and fit time on both shipped scenarios (5 folds, with MFM as the
+    reference): as configured by default (Huber's δ and λ chosen per window of periods), with
+    both chosen per period, and with squares and λ chosen per period."""
+    variants = {
+        "default": RsmOptions(),
+        "chosen per period": RsmOptions(window_periods=1),
+        "squares, per period": RsmOptions(huber_grid_s=(np.inf,), window_periods=1),
+    }
+    out = []
+    for name, trips, pool in (("march_weekday", MARCH, "weekdays"), ("june_burst", JUNE, "none")):
+        for variant, rsm in variants.items():
+            config = CalibrationConfig(methods=("mfm", "rsm"), folds=5, pool=pool, rsm=rsm)
+            cal = calibrate(net, trips, config, boundary=BOUNDARY)
+            methods = cal.summary["methods"]
+            held, mfm = methods["rsm"]["held_out"], methods["mfm"]["held_out"]
+            chosen = [str(v) for v in methods["rsm"]["huber_s"]["in_sample_per_period"]]
+            row = {
+                "scenario": name,
+                "rsm": variant,
+                "trips": cal.summary["n_trips_used"],
+                "periods": cal.summary["n_periods"],
+                "fit_s": round(cal.summary["timings_s"]["fit"], 1),
+                "held_out_p50_s": held["p50_s"],
+                "held_out_p50_over_mfm": round(held["p50_s"] / mfm["p50_s"], 4),
+                "held_out_p95_min": round(held["p95_s"] / 60, 3),
+                "mfm_held_out_p50_s": mfm["p50_s"],
+                "huber_s_in_sample": {
+                    str(v): chosen.count(v) for v in sorted(set(map(str, chosen)))
+                },
+            }
+            print("rsm_choice", row, flush=True)
+            out.append(row)
     return out
 
 
@@ -597,6 +636,8 @@ def main() -> None:
             result["fit"] = bench_fit(net, day_file)
         if "fit_periods" in sections:
             result["fit_periods"] = bench_fit_periods(net)
+        if "rsm_choice" in sections:
+            result["rsm_choice"] = bench_rsm_choice(net)
         if "dense_period" in sections:
             result["dense_period"] = bench_dense_period(net, tmp)
         month = (args.month_days, args.month_trips, "weekdays")
@@ -639,6 +680,11 @@ def print_table(result: dict) -> None:
             f"ratio; plain sumo | {a['median_s']} / {a['p95_s']} s, "
             f"{r['simulated_over_calibrated']}; {b['median_s']} / {b['p95_s']} s, "
             f"{r['plain_sumo_over_calibrated']} ({r['sumo_runs']} runs, {r['wall_s']} s) |"
+        )
+    for r in result.get("rsm_choice", []):
+        print(
+            f"| RSM held out, {r['scenario']} ({r['rsm']}): p50 over MFM's, p95; fit time | "
+            f"{r['held_out_p50_over_mfm']}x, {r['held_out_p95_min']} min; {r['fit_s']} s |"
         )
     if "match" in result:
         print(f"| points matched per second | {result['match']['points_per_s']:,} |")

@@ -116,7 +116,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         jobs=args.jobs,
         solvers=_parse_pairs(args.solver, "--solver", "METHOD=SOLVER"),
         cluster=args.cluster or "",
-        rsm=replace(_CAL.rsm, strength=args.rsm_strength),
+        rsm=replace(_CAL.rsm, strength=args.rsm_strength, huber_s=args.rsm_huber_s),
         trip_filter=replace(_CAL.trip_filter, timezone=args.timezone),
     )
     cal = calibrate(
@@ -363,6 +363,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=_CAL.rsm.strength,
         help="fixed RSM regularisation strength λ (none: chosen by inner cross-validation)",
+    )
+    p.add_argument(
+        "--rsm-huber-s",
+        type=float,
+        default=_CAL.rsm.huber_s,
+        help="fixed δ of RSM's Huber loss [s] (inf: squares; none: chosen by inner "
+        "cross-validation)",
     )
     p.add_argument("--period-min", type=float, default=_CAL.period_min, help="ΔT_scale [min]")
     p.add_argument(

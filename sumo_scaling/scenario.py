@@ -186,8 +186,9 @@ def load_scenario(path: str | Path) -> Scenario:
     if "methods" in cal:
         cal["methods"] = tuple(cal["methods"])
     rsm = {name: cal.pop(key) for key, name in _RSM_KEYS.items() if key in cal}
-    if "strengths" in rsm and not isinstance(rsm["strengths"], str):
-        rsm["strengths"] = tuple(rsm["strengths"])
+    for grid in ("strengths", "huber_grid_s"):
+        if grid in rsm and not isinstance(rsm[grid], str):
+            rsm[grid] = tuple(rsm[grid])
     placement = {key: cal.pop(key) for key in _PLACEMENT_KEYS if key in cal}
     if "address" in doc.get("cluster", {}):
         cal["cluster"] = str(doc["cluster"]["address"])

@@ -268,3 +268,40 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
     assert calls[-1] is None
     exact = np.clip(problem._solve_exactly(10.0, None), problem.lo, problem.hi)
     np.testing.assert_allclose(objective(problem, 10.0, x), objective(problem, 10.0, exact))
+
+
+def _huber_objective(qp, huber_s: float, x: np.ndarray) -> float:
+    """A Huber RSM's objective at factors x, its cell paces at their best for them."""
+    from scipy.linalg import solve
+
+    from sumo_scaling.calibration.solvers import huber_loss
+
+    pen, k = qp.penalty, qp.k
+    z = np.concatenate([x, solve(pen[k:, k:].toarray(), -(pen[k:, :k] @ x))])
+    return float(huber_loss(qp.m @ x - qp.t, huber_s).sum() + 0.5 * z @ (pen @ z))
+
+
+def test_huber_paths_reach_the_same_objective(midtown_net, root, monkeypatch):
+    """On the real June burst: RSM with Huber's loss reaches one objective by the certified
+    first-order path and by Clarabel's QP with the Huber pieces as variables, within 1e-6."""
+    from sumo_scaling.calibration import rsm_huber
+    from sumo_scaling.calibration.rsm import RsmProblem
+
+    calls = []
+    real = rsm_huber.first_order_box_lsq
+    monkeypatch.setattr(
+        rsm_huber, "first_order_box_lsq", lambda *a, **k: calls.append(z := real(*a, **k)) or z
+    )
+    a, t, edges = _june_burst_busiest_period(midtown_net, root)
+    problem = RsmProblem(a, t, edges, kappa=0.1)
+    for strength, huber_s in ((10.0, 120.0), (100.0, 240.0)):
+        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: True)
+        fast = problem.solve_huber(strength, huber_s)
+        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: False)
+        exact = problem.solve_huber(strength, huber_s)
+        for x in (fast, exact):
+            assert np.all(x >= problem.lo) and np.all(x <= problem.hi)
+        qp = problem._huber[strength]
+        exact_value = _huber_objective(qp, huber_s, exact)
+        assert abs(_huber_objective(qp, huber_s, fast) - exact_value) <= 1e-6 * exact_value
+    assert len(calls) == 2 and all(z is not None for z in calls)  # both certified

@@ -1,5 +1,7 @@
 """The regularised scaling method (RSM): generalises where SSM and ASM overfit."""
 
+import json
+
 import numpy as np
 import pytest
 from synthetic import geo_grid, make_trips
@@ -8,7 +10,13 @@ from sumo_scaling.calibration.config import CalibrationConfig
 from sumo_scaling.calibration.methods import fill, fit_edges
 from sumo_scaling.calibration.pipeline import calibrate
 from sumo_scaling.calibration.problem import EdgeTerms, FitProblem
-from sumo_scaling.calibration.rsm import RsmOptions, choose_strength, fit_rsm, inner_scores
+from sumo_scaling.calibration.rsm import (
+    RsmOptions,
+    choose_rsm,
+    choose_strength,
+    fit_rsm,
+    inner_scores,
+)
 from sumo_scaling.core.network import load_network
 
 
@@ -139,3 +147,64 @@ def test_rsm_beside_ssm_equals_rsm_alone(grid_net, tmp_path):
     np.testing.assert_array_equal(both.factors["rsm"], both.factors["ssm"])
     for key in ("in_sample", "held_out"):
         assert both.summary["methods"]["rsm"][key] == alone.summary["methods"]["rsm"][key]
+
+
+def _with_meter_running(problem: FitProblem, share: float, extra_s: float, seed: int):
+    """The trips with ``extra_s`` seconds added to a random ``share`` of them."""
+    hit = np.random.default_rng(seed).random(len(problem)) < share
+    t = problem.duration_s + extra_s * hit
+    return FitProblem(problem.routes, t, problem.od_key, problem.edges)
+
+
+def test_huber_loss_resists_trips_with_the_meter_left_running(big_grid):
+    net, clean = _period(big_grid, 300, 0.05, 5)
+    noisy = _with_meter_running(clean, 0.1, 900.0, 1)  # a tenth of the trips 15 min long
+    edges, true, free = noisy.edges, _smooth_factors(net), noisy.edges.free_time_s
+    a, t = noisy.averaged()
+
+    def edge_time_error(fit):
+        obs = fit.observed
+        return np.median(np.abs(fit.factor[obs] - true[obs]) * free[obs])
+
+    squares = fill(fit_rsm(a, t, edges, 10.0), edges)
+    huber = fill(fit_rsm(a, t, edges, 10.0, huber_s=60.0), edges)
+    assert huber.huber_s == 60.0 and np.all(huber.factor >= 1.0)
+    assert edge_time_error(huber) < 0.5 * edge_time_error(squares)
+    # a δ far above every residual is squares
+    wide = fill(fit_rsm(a, t, edges, 10.0, huber_s=1e7), edges)
+    np.testing.assert_allclose(wide.factor, squares.factor, rtol=1e-4)
+    # the inner validation leaves squares for the trips with outliers
+    assert np.isfinite(choose_rsm([noisy])[1])
+
+
+def test_huber_choice_is_fixed_by_the_options(big_grid):
+    _, problem = _period(big_grid, 300, 0.05, 5)
+    strength, huber_s = choose_rsm([problem], RsmOptions(strength=10.0, huber_s=120.0))
+    assert (strength, huber_s) == (10.0, 120.0)
+    strength, huber_s = choose_rsm([problem], RsmOptions(huber_grid_s=(np.inf,)))
+    assert huber_s == np.inf and strength == choose_strength(problem)
+
+
+def test_windows_are_runs_of_consecutive_periods():
+    from sumo_scaling.calibration.fitting import rsm_windows
+
+    begin_s = np.array([0.0, 1800.0, 3600.0, 9000.0, 10800.0, 12600.0])
+    assert rsm_windows(begin_s, 1800.0, 2) == [[0, 1], [2], [3, 4], [5]]
+    assert rsm_windows(begin_s, 1800.0, 6) == [[0, 1, 2], [3, 4, 5]]
+    assert rsm_windows(begin_s, 1800.0, 1) == [[p] for p in range(6)]
+
+
+def test_a_window_shares_its_choice_and_records_it(big_grid, tmp_path):
+    # four 10-minute periods of one smooth city: one window chooses λ and δ for all of them
+    net = load_network(big_grid)
+    trips, _ = make_trips(big_grid, _smooth_factors(net), 200, seed=4, noise_sd=0.1, spread_s=2400)
+    path = tmp_path / "trips.csv"
+    trips.to_csv(path, index=False)
+    cfg = CalibrationConfig(methods=("mfm", "rsm"), folds=2, jobs=1, cell_m=400.0, period_min=10)
+    summary = calibrate(net, path, cfg).summary
+    rsm = summary["methods"]["rsm"]
+    assert summary["n_periods"] == 4
+    for name in ("strength", "huber_s"):
+        assert len(set(map(str, rsm[name]["in_sample_per_period"]))) == 1, rsm
+        assert rsm[name]["held_out_folds_median"] is not None
+    json.dumps(summary, allow_nan=False)  # δ = ∞ is written as "inf"

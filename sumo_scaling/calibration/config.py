@@ -6,6 +6,8 @@ import numbers
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 
+import numpy as np
+
 from ..core.cluster import check_address
 from ..core.errors import InputError
 from ..core.placement import PlacementOptions
@@ -69,15 +71,25 @@ class CalibrationConfig:
             raise InputError(
                 f"folds must be 0 (no held-out evaluation) or at least 2, got {self.folds}"
             )
-        rsm = replace(self.rsm, strengths=tuple(self.rsm.strengths))
+        rsm = replace(
+            self.rsm,
+            strengths=tuple(self.rsm.strengths),
+            huber_grid_s=tuple(self.rsm.huber_grid_s),
+        )
         strengths = list(rsm.strengths) + [rsm.strength or 0.0]
-        if not rsm.strengths or any(not (v >= 0) for v in strengths):
+        if not rsm.strengths or not all(_positive(v) or v == 0 for v in strengths):
             raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
+        huber = list(rsm.huber_grid_s) + [np.inf if rsm.huber_s is None else rsm.huber_s]
+        if not rsm.huber_grid_s or not all(_positive(v) for v in huber):
+            raise InputError(
+                f"RSM Huber deltas must be positive seconds (inf: squares), got {huber}"
+            )
         rsm_rules = {
             "inner_folds": (rsm.inner_folds >= 2, "at least 2"),
             "inner_rounds": (rsm.inner_rounds >= 1, "at least 1"),
             "kappa": (rsm.kappa > 0, "positive"),
             "stop_errors": (rsm.stop_errors > 0, "positive (inf: the whole λ grid)"),
+            "window_periods": (rsm.window_periods >= 1, "at least 1"),
         }
         for name, (ok, rule) in rsm_rules.items():
             if not ok:
@@ -94,7 +106,22 @@ class CalibrationConfig:
         d = asdict(self)
         d["methods"] = list(self.methods)
         d["solvers"] = {m: self.solver(m) for m in self.methods}
+        rsm = d["rsm"]
+        rsm["huber_grid_s"] = [json_number(v) for v in rsm["huber_grid_s"]]
+        rsm["huber_s"] = None if rsm["huber_s"] is None else json_number(rsm["huber_s"])
         return d
+
+
+def json_number(value: float) -> float | str | None:
+    """A number for JSON, which has no ∞ or NaN: ``"inf"`` (such as squares' δ), null (a fit
+    that fell back to MFM), or the number."""
+    if np.isnan(value):
+        return None
+    return "inf" if np.isinf(value) else float(value)
+
+
+def _positive(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and value > 0
 
 
 def _check_numbers(obj, prefix: str) -> None:

@@ -19,7 +19,7 @@ from ..core.cluster import map_tasks
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
-from .rsm import RsmOptions, RsmProblem, choose_strength
+from .rsm import RsmOptions, RsmProblem, choose_rsm
 from .solvers import FitError
 
 #: Relative cost per method (the fit benchmark), to start the longest jobs first.
@@ -37,30 +37,45 @@ def fit_period(
     """Fit one period from its trips: average by origin-destination, fit ``method``, fill.
 
     ``seed``: RSM's inner folds; ``ssm``: SSM's fit of the same trips with Clarabel, which is
-    RSM's when RSM chooses λ = 0.
+    RSM's when RSM chooses λ = 0 with squares.
     """
     if method != "rsm":
         a_avg, t_avg = problem.averaged()
         return fill(fit_edges(method, a_avg, t_avg, problem.edges, solver), problem.edges)
-    strength = rsm.strength
-    if strength is None:
-        strength = choose_strength(problem, rsm, seed)
-    if strength <= 0 and ssm is not None:
-        return Fit(ssm.factor, ssm.observed, 0.0)
-    a_avg, t_avg = problem.averaged()
-    return RsmProblem(a_avg, t_avg, problem.edges, rsm.kappa).fit(strength)
+    return fit_rsm_window([problem], rsm, seed, [ssm])[0]
+
+
+def fit_rsm_window(
+    problems: Sequence[FitProblem],
+    rsm: RsmOptions = RsmOptions(),
+    seed: int = 1,
+    ssm: Sequence[Fit | None] | None = None,
+) -> list[Fit]:
+    """RSM of a window of periods: λ and δ chosen on all of their trips (:func:`choose_rsm`),
+    then each period fitted alone; ``ssm``: each period's SSM fit by Clarabel, or None."""
+    strength, huber_s = choose_rsm(problems, rsm, seed)
+    fits = []
+    for problem, ssm_fit in zip(problems, ssm or [None] * len(problems)):
+        if strength <= 0 and np.isinf(huber_s) and ssm_fit is not None:
+            fits.append(Fit(ssm_fit.factor, ssm_fit.observed, 0.0, np.inf))
+            continue
+        a_avg, t_avg = problem.averaged()
+        rsm_problem = RsmProblem(a_avg, t_avg, problem.edges, rsm.kappa)
+        fits.append(rsm_problem.fit(strength, huber_s=huber_s))
+    return fits
 
 
 @dataclass(frozen=True)
 class FitJob:
-    """Fits of ``methods`` on the trips ``rows`` of one period and fold (fold -1: all of the
-    period's trips); ``nnz``: their routes' nonzeros, for the cost."""
+    """Fits of ``methods`` on the trips ``rows`` of each of ``periods`` in one fold (fold -1: all
+    of the periods' trips): several periods for RSM's window, one for the others; ``nnz``: their
+    routes' nonzeros, for the cost."""
 
-    period: int
+    periods: tuple[int, ...]
     fold: int
     methods: tuple[str, ...]
     solvers: tuple[str, ...]
-    rows: np.ndarray
+    rows: tuple[np.ndarray, ...]
     nnz: int
 
     def cost(self) -> float:
@@ -69,26 +84,24 @@ class FitJob:
 
 @dataclass(frozen=True)
 class FitTask:
-    """A job with its trips' ``routes``, ``duration_s`` and ``od_key``: what goes to a worker
-    (the network's edge terms travel apart, once per worker)."""
+    """A job with its periods' trips, ``routes``, ``duration_s`` and ``od_key`` each: what
+    goes to a worker (the network's edge terms travel apart, once per worker)."""
 
     job: FitJob
-    routes: sp.csr_matrix
-    duration_s: np.ndarray
-    od_key: np.ndarray
+    parts: tuple[tuple[sp.csr_matrix, np.ndarray, np.ndarray], ...]
 
     @classmethod
     def of(cls, job: FitJob, trips: FitProblem) -> FitTask:
-        sub = trips.subset(job.rows)
-        return cls(job, sub.routes, sub.duration_s, sub.od_key)
+        subs = [trips.subset(rows) for rows in job.rows]
+        return cls(job, tuple((sub.routes, sub.duration_s, sub.od_key) for sub in subs))
 
-    def problem(self, edges: EdgeTerms) -> FitProblem:
-        return FitProblem(self.routes, self.duration_s, self.od_key, edges)
+    def problems(self, edges: EdgeTerms) -> list[FitProblem]:
+        return [FitProblem(routes, t, key, edges) for routes, t, key in self.parts]
 
 
 @dataclass(frozen=True)
 class FitResult:
-    """One fit of a job, or the solver's message where it failed."""
+    """One fit of a job's period, or the solver's message where it failed."""
 
     method: str
     period: int
@@ -105,19 +118,41 @@ class FitRunner:
     seed: int = 1
 
     def run(self, task: FitTask, edges: EdgeTerms) -> list[FitResult]:
-        """The job's fits in order; RSM reuses SSM's fit when it chooses λ = 0."""
-        job, problem = task.job, task.problem(edges)
-        out, ssm = [], None
+        """The job's fits, method by method and period by period; RSM reuses SSM's fits when
+        it chooses λ = 0 with squares."""
+        job, problems = task.job, task.problems(edges)
+        out: list[FitResult] = []
+        ssm: list[Fit | None] = [None] * len(problems)
         for method, solver in zip(job.methods, job.solvers):
             try:
-                fit = fit_period(method, problem, solver, self.rsm, self.seed, ssm)
+                if method == "rsm":
+                    fits = fit_rsm_window(problems, self.rsm, self.seed, ssm)
+                else:
+                    fits = [fit_period(method, problem, solver) for problem in problems]
             except (FitError, ValueError, ArithmeticError) as exc:
-                out.append(FitResult(method, job.period, job.fold, None, f"{exc}"))
+                out += [FitResult(method, p, job.fold, None, f"{exc}") for p in job.periods]
                 continue
             if method == "ssm":
-                ssm = fit
-            out.append(FitResult(method, job.period, job.fold, fit))
+                ssm = list(fits)
+            out += [FitResult(method, p, job.fold, fit) for p, fit in zip(job.periods, fits)]
         return out
+
+
+def rsm_windows(begin_s: np.ndarray, period_s: float, window_periods: int) -> list[list[int]]:
+    """Periods in windows of up to ``window_periods`` consecutive ones (a gap of a period or
+    more without trips starts a new window)."""
+    windows: list[list[int]] = []
+    for p, begin in enumerate(begin_s):
+        last = windows[-1] if windows else None
+        if (
+            last is not None
+            and len(last) < window_periods
+            and begin - begin_s[last[-1]] <= period_s * (1 + 1e-9)
+        ):
+            last.append(p)
+        else:
+            windows.append([p])
+    return windows
 
 
 def plan_jobs(
@@ -127,8 +162,9 @@ def plan_jobs(
     folds: int,
     methods: Sequence[str],
     solvers: dict[str, str],
+    windows: Sequence[Sequence[int]] | None = None,
 ) -> list[FitJob]:
-    """Every (period, fold) job of every method, largest first.
+    """Every (period, fold) job of every method, and RSM's by (window, fold), largest first.
 
     SSM and RSM of the same trips share a job when SSM uses Clarabel: RSM's fit with λ = 0 is
     then SSM's (the same problem and solver), which dense periods usually choose.
@@ -136,17 +172,25 @@ def plan_jobs(
     groups = [(m,) for m in methods]
     if {"ssm", "rsm"} <= set(methods) and solvers["ssm"] == "clarabel":
         groups = [g for g in groups if g[0] not in ("ssm", "rsm")] + [("ssm", "rsm")]
+    singles = [[p] for p in range(len(rows_of_period))]
     row_nnz = np.diff(problem.routes.indptr)
     jobs = []
     for group in groups:
-        for p, rows in enumerate(rows_of_period):
-            subsets = [(-1, rows)] + [(f, rows[fold_of_trip[rows] != f]) for f in range(folds)]
-            for f, train in subsets:
-                if len(train) and (f < 0 or len(train) < len(rows)):
+        for window in windows if windows is not None and "rsm" in group else singles:
+            for f in range(-1, folds):
+                # the window's periods with trips to fit and, in a fold, trips to predict
+                periods, train = [], []
+                for p in window:
+                    rows = rows_of_period[p]
+                    kept = rows if f < 0 else rows[fold_of_trip[rows] != f]
+                    if len(kept) and (f < 0 or len(kept) < len(rows)):
+                        periods.append(p)
+                        train.append(kept)
+                if periods:
                     solver = tuple(solvers[m] for m in group)
-                    nnz = int(row_nnz[train].sum())
-                    jobs.append(FitJob(p, f, group, solver, train, nnz))
-    jobs.sort(key=lambda job: (-job.cost(), job.methods, job.period, job.fold))
+                    nnz = int(sum(row_nnz[r].sum() for r in train))
+                    jobs.append(FitJob(tuple(periods), f, group, solver, tuple(train), nnz))
+    jobs.sort(key=lambda job: (-job.cost(), job.methods, job.periods, job.fold))
     return jobs
 
 
@@ -162,20 +206,20 @@ def run_jobs(
     ``client`` if given (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local
     processes (0: one per core; 1: this process). A job's trips are copied out when it is sent,
     a few jobs ahead of the workers, so that memory holds the trips about once."""
-    total = sum(len(job.methods) for job in jobs)
+    total = sum(_n_fits(job) for job in jobs)
     tasks = (FitTask.of(job, trips) for job in jobs)
     with progress_bar(progress, "fit", " fits", total) as bar:
         if client is not None:
             shared = {"edges": trips.edges}
             for i, results in map_tasks(client, runner.run, tasks, shared, window=64):
                 yield from results
-                bar.update(len(jobs[i].methods))
+                bar.update(_n_fits(jobs[i]))
             return
         n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
         if n_workers <= 1:
             for task in tasks:
                 yield from runner.run(task, trips.edges)
-                bar.update(len(task.job.methods))
+                bar.update(_n_fits(task.job))
             return
         run = partial(runner.run, edges=trips.edges)
         with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("fork")) as pool:
@@ -187,7 +231,11 @@ def run_jobs(
                 for future in done:
                     job = pending.pop(future)
                     yield from future.result()
-                    bar.update(len(job.methods))
+                    bar.update(_n_fits(job))
                     following = next(tasks, None)
                     if following is not None:
                         pending[pool.submit(run, following)] = following.job
+
+
+def _n_fits(job: FitJob) -> int:
+    return len(job.methods) * len(job.periods)

@@ -7,7 +7,7 @@ travel time ``x_e * free_time_s[e]``, and respects ``1 <= x_e <= upper[e]``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -21,12 +21,14 @@ from .solvers import DEFAULT_SOLVER, SOLVERS, solve_absolute, solve_squares
 class Fit:
     """Factors of one period: ``factor`` for every edge, ``observed`` where a route used it.
 
-    ``strength`` is RSM's regularisation strength λ (NaN for the other methods).
+    ``strength`` is RSM's regularisation strength λ and ``huber_s`` its Huber loss's δ (∞:
+    squares); NaN for the other methods.
     """
 
     factor: np.ndarray
     observed: np.ndarray
     strength: float = float("nan")
+    huber_s: float = float("nan")
 
 
 def observed_fit(n_edges: int, used: np.ndarray, x: np.ndarray, strength: float = np.nan) -> Fit:
@@ -88,4 +90,4 @@ def fill(fit: Fit, edges: EdgeTerms) -> Fit:
     overall = float(fit.factor[obs].mean())
     filled = np.divide(s, c, out=np.full(len(s), overall), where=c > 0)
     factor = np.where(obs, fit.factor, np.clip(filled, 1.0, edges.upper))
-    return Fit(factor, obs, fit.strength)
+    return replace(fit, factor=factor)

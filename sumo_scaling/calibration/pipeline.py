@@ -27,9 +27,9 @@ from ..core.network import Network, load_network
 from ..core.placement import Placement, place_chunks, rebatched
 from ..core.progress import progress_bar
 from ..core.trips import ReadCounts, iter_trips
-from .config import CalibrationConfig
+from .config import CalibrationConfig, json_number
 from .evaluation import assign_folds, held_out_times, in_sample_times
-from .fitting import FitJob, FitRunner, fit_period, plan_jobs, run_jobs
+from .fitting import FitJob, FitRunner, fit_period, plan_jobs, rsm_windows, run_jobs
 from .methods import Fit
 from .periods import assign_periods
 from .problem import EdgeTerms, FitProblem
@@ -108,7 +108,8 @@ def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> 
     problem = FitProblem(placed.route_matrix, trips.duration_s.to_numpy(), placed.od_key, edges)
     rows_of = [np.flatnonzero(p_of_trip == p) for p in range(len(begin_s))]
     solvers = {m: config.solver(m) for m in config.methods}
-    jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers)
+    windows = rsm_windows(begin_s, config.period_min * 60.0, config.rsm.window_periods)
+    jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers, windows)
     runner = FitRunner(config.rsm, config.seed + 1)
     fits, failures = _collect(jobs, runner, problem, config, progress, client)
     read["timings_s"]["fit"] = time.perf_counter() - clock
@@ -235,13 +236,9 @@ def _evaluate(
         trips[f"{method}_held_out_s"] = held
         summary[method] = {"in_sample": error_stats(in_s, dur), "held_out": error_stats(held, dur)}
         if method == "rsm":
-            folds_chosen = [
-                fit.strength for (m, _, f), fit in fits.items() if m == method and f >= 0
-            ]
-            summary[method]["strength"] = {
-                "in_sample_per_period": [fit.strength for fit in in_sample],
-                "held_out_folds_median": float(np.median(folds_chosen)) if folds_chosen else None,
-            }
+            held_fits = [fit for (m, _, f), fit in fits.items() if m == method and f >= 0]
+            for name in ("strength", "huber_s"):
+                summary[method][name] = _chosen(name, in_sample, held_fits)
         failed = [
             {"period_begin_s": float(begin_s[p]), "fold": f, "error": msg, "fallback": "mfm"}
             for (m, p, f), msg in sorted(failures.items())
@@ -250,6 +247,15 @@ def _evaluate(
         if failed:
             summary[method]["failed_fits"] = failed
     return factors, observed, summary
+
+
+def _chosen(name: str, in_sample: list[Fit], held_out: list[Fit]) -> dict:
+    """RSM's chosen ``name`` per period in sample, and its median over the held-out fits."""
+    chosen = [getattr(fit, name) for fit in held_out]
+    return {
+        "in_sample_per_period": [json_number(getattr(fit, name)) for fit in in_sample],
+        "held_out_folds_median": json_number(float(np.median(chosen))) if chosen else None,
+    }
 
 
 def _collect(
@@ -262,16 +268,21 @@ def _collect(
 ) -> tuple[dict[tuple[str, int, int], Fit], dict[tuple[str, int, int], str]]:
     """Every fit by (method, period, fold), in the jobs' order whatever order they finish in;
     a failed fit falls back to MFM on its trips and its solver's message is kept."""
-    job_of = {(m, job.period, job.fold): job for job in jobs for m in job.methods}
+    rows_of = {
+        (m, p, job.fold): rows
+        for job in jobs
+        for m in job.methods
+        for p, rows in zip(job.periods, job.rows)
+    }
     done = {}
     for res in run_jobs(jobs, runner, trips, config.jobs, client, progress):
         done[(res.method, res.period, res.fold)] = res
     fits, failures = {}, {}
-    for key, job in job_of.items():
+    for key, rows in rows_of.items():
         res = done[key]
         if res.fit is None:
             failures[key] = res.error
-            fits[key] = fit_period("mfm", trips.subset(job.rows))
+            fits[key] = fit_period("mfm", trips.subset(rows))
         else:
             fits[key] = res.fit
     return fits, failures

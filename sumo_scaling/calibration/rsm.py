@@ -1,9 +1,11 @@
-"""RSM, regularised scaling: SSM's loss and bounds plus a hierarchical pace prior, with its
-strength λ chosen by inner cross-validation on the training trips."""
+"""RSM, regularised scaling: SSM's bounds, a hierarchical pace prior of strength λ and Huber's
+loss of the trips (δ; ∞: SSM's squares), both chosen by inner cross-validation on the training
+trips of a window of periods."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -11,6 +13,7 @@ import scipy.sparse as sp
 from .evaluation import assign_folds
 from .methods import Fit, fill, observed_fit, used_columns
 from .problem import EdgeTerms, FitProblem, average_by_key
+from .rsm_huber import HuberQp, pace_prior
 from .solvers import (
     FIRST_ORDER_GAP,
     SCREEN_FROM,
@@ -31,19 +34,24 @@ INNER_TOL = 1e-4
 
 @dataclass(frozen=True)
 class RsmOptions:
-    """The λ grid searched by inner cross-validation, or one fixed λ.
+    """RSM's choices: the λ grid searched by inner cross-validation, or one fixed λ; likewise
+    the Huber loss's δ in seconds (``huber_grid_s``, ``huber_s``; ∞: squares).
 
-    ``kappa`` weighs the cell level (cell paces toward one network pace) against the edge level
-    (edge times toward their cell's pace); ``inner_folds`` splits the training trips for choosing
-    λ, of which the first ``inner_rounds`` are held out in turn (1: one validation split, the
-    cheapest). The grid is walked from weak to strong and the walk stops at a rising score
-    ``stop_errors`` standard errors (relative ``1/sqrt(n)`` each) above the best: such a λ is
-    clearly worse and, past the minimum of the score curve, so is every stronger one (``inf``
-    walks the whole grid).
+    λ and δ are chosen per window of ``window_periods`` consecutive periods, on the validation
+    trips of all of them (see :func:`choose_rsm`). ``kappa`` weighs the cell level (cell paces
+    toward one network pace) against the edge level (edge times toward their cell's pace);
+    ``inner_folds`` splits each period's training trips, of which the first ``inner_rounds``
+    are held out in turn (1: one validation split, the cheapest). λ is walked from weak to
+    strong and the walk stops at a rising score ``stop_errors`` standard errors (relative
+    ``1/sqrt(n)`` each) above the best: such a λ is clearly worse and, past the minimum of the
+    score curve, so is every stronger one (``inf`` walks the whole grid).
     """
 
     strengths: tuple[float, ...] = (0.0, 10.0, 100.0, 1000.0)
     strength: float | None = None
+    huber_grid_s: tuple[float, ...] = (60.0, 120.0, 240.0, np.inf)
+    huber_s: float | None = None
+    window_periods: int = 6
     kappa: float = 0.1
     inner_folds: int = 2
     inner_rounds: int = 1
@@ -59,6 +67,7 @@ class RsmProblem:
     by the certified first-order path, else exactly by Clarabel, with the trip residuals r as
     variables or on the normal equations (see :func:`~.solvers.use_normal_equations`), screened
     with many edges; exact solves at λ > 0 with the same tolerance share one Clarabel setup.
+    With Huber's loss (:meth:`solve_huber`), the same prior by :class:`~.rsm_huber.HuberQp`.
     """
 
     def __init__(self, a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms, kappa: float):
@@ -72,6 +81,7 @@ class RsmProblem:
         self._penalty_whole: sp.csr_matrix | None = None
         self._n_cells = 0
         self._qps: dict[float | None, ClarabelQp] = {}
+        self._huber: dict[float, HuberQp] = {}
         self._last: np.ndarray | None = None  # the latest solve's factors: a screening's start
 
     def solve(self, strength: float, tol: float | None = None) -> np.ndarray:
@@ -113,33 +123,29 @@ class RsmProblem:
             )
         return self._qps[tol].solve(p, q)[:k]
 
-    def fit(self, strength: float, tol: float | None = None) -> Fit:
-        """All edges' factors at λ = ``strength``, unobserved ones filled."""
-        x = self.solve(strength, tol)
-        return fill(observed_fit(self.edges.n_edges, self.used, x, strength), self.edges)
+    def solve_huber(self, strength: float, huber_s: float, tol: float | None = None):
+        """Factors of the used edges at λ = ``strength`` with Huber's loss at δ = ``huber_s``
+        (:class:`~.rsm_huber.HuberQp`, one per λ)."""
+        if strength not in self._huber:
+            penalty = 2.0 * strength * self._symmetric_penalty() if strength > 0 else None
+            n_free = self._n_cells + 1 if strength > 0 else 0
+            self._huber[strength] = HuberQp(self.m, self.t, self.lo, self.hi, penalty, n_free)
+        return self._huber[strength].solve(huber_s, tol)
+
+    def fit(self, strength: float, tol: float | None = None, huber_s: float = np.inf) -> Fit:
+        """All edges' factors at λ = ``strength`` and δ = ``huber_s`` (∞: squares), unobserved
+        ones filled."""
+        if np.isinf(huber_s):
+            x = self.solve(strength, tol)
+        else:
+            x = self.solve_huber(strength, huber_s, tol)
+        fit = observed_fit(self.edges.n_edges, self.used, x, strength)
+        return fill(replace(fit, huber_s=float(huber_s)), self.edges)
 
     def _penalty(self) -> sp.csc_matrix:
         """The prior's matrix in (x, h, η), upper triangle: the prior at λ is λ zᵀ(it)z."""
-        if self._penalty_upper is not None:
-            return self._penalty_upper
-        free_time_s, edge_cells, kappa = self.edges.free_time_s, self.edges.cells, self.kappa
-        length_m, used = self.edges.length_m, self.used
-        length = (free_time_s if length_m is None else length_m)[used]
-        cells = edge_cells[used]
-        cells = cells[:, np.flatnonzero(cells.getnnz(axis=0) > 0)]
-        b = sp.diags(1.0 / np.asarray(cells.sum(axis=1)).ravel()) @ cells
-        e = (sp.diags(length) @ b).tocsc()
-        w2 = b.T @ length**2
-        dd = sp.diags(free_time_s[used])
-        self._n_cells = e.shape[1]
-        penalty = sp.bmat(
-            [
-                [dd @ dd, -(dd @ e), None],
-                [None, e.T @ e + kappa * sp.diags(w2), -kappa * sp.csc_matrix(w2[:, None])],
-                [None, None, sp.csc_matrix([[kappa * w2.sum()]])],
-            ]
-        )
-        self._penalty_upper = sp.triu(penalty, format="csc")
+        if self._penalty_upper is None:
+            self._penalty_upper, self._n_cells = pace_prior(self.edges, self.used, self.kappa)
         return self._penalty_upper
 
     def _symmetric_penalty(self) -> sp.csr_matrix:
@@ -175,8 +181,10 @@ def fit_rsm(
     strength: float,
     kappa: float = RsmOptions.kappa,
     tol: float | None = None,
+    huber_s: float = np.inf,
 ) -> Fit:
-    """RSM with a given λ: edge paces shrunk toward their cells' paces, cells toward one pace.
+    """RSM with a given λ (and Huber's loss at δ = ``huber_s``; ∞: squares): edge paces shrunk
+    toward their cells' paces, cells toward one pace.
 
     The penalty is in seconds: λ Σ_e (x_e t_e − length_e h_cell(e))² + λ κ Σ_g w_g² (h_g − η)²,
     beside SSM's squared trip-time residuals and with its bounds; w_g² sums the squared lengths
@@ -186,54 +194,111 @@ def fit_rsm(
     (see :func:`~sumo_scaling.calibration.methods.fill`).
     """
     problem = RsmProblem(a, t_s, edges, kappa)
-    return observed_fit(edges.n_edges, problem.used, problem.solve(strength, tol), strength)
+    if np.isinf(huber_s):
+        x = problem.solve(strength, tol)
+    else:
+        x = problem.solve_huber(strength, huber_s, tol)
+    fit = observed_fit(edges.n_edges, problem.used, x, strength)
+    return replace(fit, huber_s=float(huber_s))
+
+
+class InnerValidation:
+    """Inner validation splits of the trips of a window's periods (each period's first
+    ``inner_rounds`` of ``inner_folds`` folds held out in turn): the median absolute error over
+    the validation trips of all of them, of RSM at any (λ, δ). Periods with fewer than
+    ``5 inner_folds`` trips are left out."""
+
+    def __init__(self, problems: Sequence[FitProblem], options: RsmOptions, seed: int):
+        self.options = options
+        self.parts = []
+        rounds = range(max(1, min(options.inner_rounds, options.inner_folds)))
+        for problem in problems:
+            if len(problem) < 5 * options.inner_folds:
+                continue
+            a, t_s = problem.routes, problem.duration_s
+            folds = assign_folds(np.zeros(len(t_s), np.int64), options.inner_folds, seed)
+            splits = []
+            for f in rounds:
+                train = folds != f
+                a_avg, t_avg = average_by_key(a[train], t_s[train], problem.od_key[train])
+                splits.append((folds == f, RsmProblem(a_avg, t_avg, problem.edges, options.kappa)))
+            self.parts.append((problem, folds < len(rounds), splits))
+        self.n = sum(int(validated.sum()) for _, validated, _ in self.parts)
+
+    def score(self, strength: float, huber_s: float = np.inf) -> float:
+        """Median absolute error of the validation trips at λ = ``strength``, δ = ``huber_s``."""
+        errors = []
+        for problem, validated, splits in self.parts:
+            a, t_s, edges = problem.routes, problem.duration_s, problem.edges
+            err = np.empty(len(t_s))
+            for test, split in splits:
+                fit = split.fit(strength, INNER_TOL, huber_s)
+                err[test] = np.abs(a[test] @ (fit.factor * edges.free_time_s) - t_s[test])
+            errors.append(err[validated])
+        return float(np.median(np.concatenate(errors)))
 
 
 def inner_scores(
     problem: FitProblem, options: RsmOptions = RsmOptions(), seed: int = 1
 ) -> tuple[dict[float, float], int]:
-    """Median absolute error on the inner validation trips of each λ walked, weak to strong.
+    """Median absolute error on the inner validation trips of each λ walked, weak to strong,
+    with squares (δ = ∞).
 
     Returns the scores and the number of validation trips (see :class:`RsmOptions` for the
     walk and its stop).
     """
-    a, t_s = problem.routes, problem.duration_s
-    folds = assign_folds(np.zeros(len(t_s), np.int64), options.inner_folds, seed)
-    rounds = range(max(1, min(options.inner_rounds, options.inner_folds)))
-    validated = folds < len(rounds)
-    clearly_worse = 1.0 + options.stop_errors / np.sqrt(validated.sum())
-    splits = []
-    for f in rounds:
-        train = folds != f
-        a_avg, t_avg = average_by_key(a[train], t_s[train], problem.od_key[train])
-        splits.append((folds == f, RsmProblem(a_avg, t_avg, problem.edges, options.kappa)))
-    free_time_s = problem.edges.free_time_s
-    err = np.empty(len(t_s))
-    scores: dict[float, float] = {}
+    inner = InnerValidation([problem], options, seed)
+    scores = _strength_walk(inner, options.strengths, options.stop_errors, np.inf)
+    return {strength: score for (strength, _), score in scores.items()}, inner.n
+
+
+def _strength_walk(
+    inner: InnerValidation, strengths: Sequence[float], stop_errors: float, huber_s: float
+) -> dict[tuple[float, float], float]:
+    """Scores by (λ, δ) of the λ walked from weak to strong at δ = ``huber_s``, until one has
+    risen ``stop_errors`` standard errors (relative ``1/sqrt(n)`` each) above the best."""
+    clearly_worse = 1.0 + stop_errors / np.sqrt(inner.n)
+    scores: dict[tuple[float, float], float] = {}
     previous = np.inf
-    for strength in sorted(options.strengths):
-        for test, split in splits:
-            fit = split.fit(strength, INNER_TOL)
-            err[test] = np.abs(a[test] @ (fit.factor * free_time_s) - t_s[test])
-        score = scores[float(strength)] = float(np.median(err[validated]))
+    for strength in sorted(strengths):
+        score = scores[(float(strength), float(huber_s))] = inner.score(strength, huber_s)
         if score > previous and score > min(scores.values()) * clearly_worse:
             break
         previous = score
-    return scores, int(validated.sum())
+    return scores
 
 
 def choose_strength(
     problem: FitProblem, options: RsmOptions = RsmOptions(), seed: int = 1
 ) -> float:
-    """λ of the grid chosen by inner cross-validation on these trips.
+    """λ of the grid chosen by inner cross-validation on these trips, with squares
+    (:func:`choose_rsm` of this one period with δ = ∞)."""
+    return choose_rsm([problem], replace(options, huber_s=np.inf), seed)[0]
 
-    The score is the median absolute error on the inner folds (:func:`inner_scores`); the strongest
-    λ whose score is within a relative ``1/sqrt(n)`` of the best wins (a one-standard-error rule),
-    so that scarce, noisy data lean toward the cells' paces. With too few trips to split, the
-    strongest λ.
+
+def choose_rsm(
+    problems: Sequence[FitProblem], options: RsmOptions = RsmOptions(), seed: int = 1
+) -> tuple[float, float]:
+    """λ and δ of a window of periods, chosen by inner cross-validation on their trips (each
+    unless fixed in ``options``).
+
+    The score is the median absolute error over the validation trips of all the window's
+    periods: pooled, it is steadier than any one period's. λ first: the walk of the grid
+    (:func:`_strength_walk`) with the largest δ (squares unless δ is fixed); then each other δ
+    at the best λ; the least score wins (λ = 0 stays with squares, SSM's loss). When no period
+    has enough trips to split, the strongest λ and the largest δ.
     """
-    if len(problem) < 5 * options.inner_folds:
-        return float(max(options.strengths))
-    scores, n_validated = inner_scores(problem, options, seed)
-    near_best = min(scores.values()) * (1.0 + 1.0 / np.sqrt(n_validated))
-    return max(strength for strength, score in scores.items() if score <= near_best)
+    strengths = options.strengths if options.strength is None else (options.strength,)
+    deltas = options.huber_grid_s if options.huber_s is None else (options.huber_s,)
+    deltas = sorted(map(float, deltas), reverse=True)
+    if len(strengths) == 1 and len(deltas) == 1:
+        return float(strengths[0]), deltas[0]
+    inner = InnerValidation(problems, options, seed)
+    if inner.n == 0:
+        return float(max(strengths)), deltas[0]
+    scores = _strength_walk(inner, strengths, options.stop_errors, deltas[0])
+    strength = min(scores, key=lambda pair: (scores[pair], -pair[0]))[0]
+    if strength > 0:
+        for huber_s in deltas[1:]:
+            scores[(strength, huber_s)] = inner.score(strength, huber_s)
+    return min(scores, key=lambda pair: (scores[pair], -pair[0], -pair[1]))

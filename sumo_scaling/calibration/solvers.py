@@ -48,6 +48,15 @@ GAP_CHECK_EVERY = 25
 #: iterations per step, when L-BFGS-B stops short of the gap.
 POLISH_STEPS = 3
 POLISH_CG_ITERATIONS = 200
+#: Halvings of a Newton step that does not lower F before the polish gives up.
+POLISH_HALVINGS = 8
+
+
+def huber_loss(r: np.ndarray, huber_s) -> np.ndarray:
+    """r² within ±δ, 2δ|r| - δ² beyond (δ = ``huber_s``, per element or one; ∞: squares)."""
+    a = np.abs(r)
+    with np.errstate(invalid="ignore"):
+        return np.where(a <= huber_s, r * r, huber_s * (2.0 * a - huber_s))
 
 
 def use_normal_equations(m: sp.spmatrix) -> bool:
@@ -234,13 +243,17 @@ class ClarabelQp:
             self.settings.tol_gap_abs = self.settings.tol_gap_rel = tol
         self._solver = None
 
-    def solve(self, p, q: np.ndarray | None = None) -> np.ndarray:
+    def solve(self, p, q: np.ndarray | None = None, q_changes: bool = False) -> np.ndarray:
         """The minimiser of ½ zᵀpz + qᵀz (``q`` zero if not given; it must not change between
-        solves of one instance)."""
+        solves of one instance unless ``q_changes``)."""
         import clarabel
 
         if self._solver is not None and self._solver.is_data_update_allowed():
-            self._solver.update(P=p)
+            if q_changes:
+                self._q = q
+                self._solver.update(P=p, q=q)
+            else:
+                self._solver.update(P=p)
         else:
             self._q = np.zeros(p.shape[0]) if q is None else q
             self._solver = clarabel.DefaultSolver(
@@ -339,9 +352,11 @@ def first_order_box_lsq(
     n_free: int = 0,
     rel_gap: float = FIRST_ORDER_GAP,
     x0: np.ndarray | None = None,
+    huber_s: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """min F(z) = ||m x - t||² + ½ zᵀ penalty z over z = (x, ``n_free`` unbounded variables),
-    lo <= x <= hi, by L-BFGS-B on Jacobi-scaled variables, from ``x0`` (else the lower bounds).
+    lo <= x <= hi, by L-BFGS-B on Jacobi-scaled variables, from ``x0`` (else the lower bounds);
+    with ``huber_s`` (δ per observation), the squares are Huber's (see :class:`BoxLeastSquares`).
 
     Every :data:`GAP_CHECK_EVERY` iterations the result so far is certified
     (:meth:`BoxLeastSquares.certified`); where L-BFGS-B stops short of ``rel_gap``, a few Newton
@@ -351,7 +366,7 @@ def first_order_box_lsq(
     from scipy.optimize import minimize
 
     try:
-        problem = BoxLeastSquares(m, t, lo, hi, penalty, n_free)
+        problem = BoxLeastSquares(m, t, lo, hi, penalty, n_free, huber_s)
     except (np.linalg.LinAlgError, ValueError):  # unbounded variables not strictly convex
         return None
     scale = problem.scale
@@ -384,17 +399,19 @@ def first_order_box_lsq(
 
 
 class BoxLeastSquares:
-    """F(z) = ||m x - t||² + ½ zᵀ penalty z over z = (x, ``n_free`` unbounded variables),
+    """F(z) = Σ_c ρ(m x - t)_c + ½ zᵀ penalty z over z = (x, ``n_free`` unbounded variables),
     lo <= x <= hi: value, gradient, Hessian products, and the certificate of a point.
 
-    ``scale``: the square root of the Hessian's diagonal. The unbounded variables' block of
-    ``penalty`` must be positive definite (else LinAlgError).
+    ρ(r) = r², or Huber's r² within ±δ_c and 2δ_c|r| - δ_c² beyond with ``huber_s`` (δ_c per
+    observation, ∞ for squares). ``scale``: the square root of the squares' Hessian diagonal. The
+    unbounded variables' block of ``penalty`` must be positive definite (else LinAlgError).
     """
 
-    def __init__(self, m, t, lo, hi, penalty: sp.csr_matrix | None, n_free: int):
+    def __init__(self, m, t, lo, hi, penalty: sp.csr_matrix | None, n_free: int, huber_s=None):
         import scipy.linalg as sla
 
         self.m, self.mt, self.t, self.lo, self.hi = m, m.T.tocsr(), t, lo, hi
+        self.huber_s, self._outside = huber_s, None
         self.penalty, self.k, self.n = penalty, m.shape[1], m.shape[1] + n_free
         diag = np.zeros(self.n)
         diag[: self.k] = 2.0 * np.asarray(m.multiply(m).sum(axis=0)).ravel()
@@ -414,8 +431,13 @@ class BoxLeastSquares:
         k = self.k
         r = self.m @ z[:k] - self.t
         grad = np.zeros_like(z)
+        if self.huber_s is None:
+            value = float(r @ r)
+        else:
+            self._outside = np.abs(r) > self.huber_s  # the Hessian's at the latest point
+            value = float(huber_loss(r, self.huber_s).sum())
+            r = np.clip(r, -self.huber_s, self.huber_s)
         grad[:k] = 2.0 * (self.mt @ r)
-        value = float(r @ r)
         if self.penalty is not None:
             pz = self.penalty @ z
             value += 0.5 * float(z @ pz)
@@ -424,7 +446,10 @@ class BoxLeastSquares:
 
     def hessian_times(self, v: np.ndarray) -> np.ndarray:
         out = np.zeros_like(v)
-        out[: self.k] = 2.0 * (self.mt @ (self.m @ v[: self.k]))
+        mv = self.m @ v[: self.k]
+        if self.huber_s is not None:
+            mv[self._outside] = 0.0
+        out[: self.k] = 2.0 * (self.mt @ mv)
         return out if self.penalty is None else out + self.penalty @ v
 
     def projected(self, z: np.ndarray) -> np.ndarray:
@@ -480,13 +505,17 @@ class BoxLeastSquares:
                 step, _ = spla.cg(
                     op, -grad[moving], rtol=1e-12, maxiter=POLISH_CG_ITERATIONS, M=pre
                 )
-            trial = z.copy()
-            trial[moving] += step
-            trial = self.projected(trial)
-            if not np.all(np.isfinite(trial)):
+            if not np.all(np.isfinite(step)):
                 return None
-            trial_value, trial_fw, trial_grad = self.gap(trial)
-            if trial_value > value:
+            for _ in range(POLISH_HALVINGS + 1):  # a Huber loss's kinks may need a shorter step
+                trial = z.copy()
+                trial[moving] += step
+                trial = self.projected(trial)
+                trial_value, trial_fw, trial_grad = self.gap(trial)
+                if trial_value <= value:
+                    break
+                step = 0.5 * step
+            else:
                 return None
             z, value, fw, grad = trial, trial_value, trial_fw, trial_grad
         return z if fw <= rel_gap * value else None
