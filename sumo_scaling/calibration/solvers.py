@@ -478,7 +478,8 @@ class BoxLeastSquares:
 
     def newton_polished(self, z: np.ndarray, rel_gap: float) -> np.ndarray | None:
         """Up to :data:`POLISH_STEPS` Newton steps (by conjugate gradients) over the variables
-        not held at a bound, until z is certified; None if a step does not lower F."""
+        not held at a bound, until z is certified; None if a step, halved up to
+        :data:`POLISH_HALVINGS` times, does not lower F."""
         import scipy.sparse.linalg as spla
 
         k = self.k
