@@ -226,21 +226,11 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
     """On the real June burst: RSM's certified first-order solves (those of dense periods), and
     λ = 0 at the inner fits' tolerance, reach the exact solver's objective within their gap
     (1e-6 relative for RSM's fits); without a certificate, the exact solver's optimum is used."""
-    from scipy.linalg import solve
-
     from sumo_scaling.calibration import solvers
     from sumo_scaling.calibration.rsm import INNER_TOL, RsmProblem
 
     def objective(problem: RsmProblem, strength: float, x: np.ndarray) -> float:
-        """||m x - t||² plus the prior at its best cell paces for these factors."""
-        value = float(np.sum((problem.m @ x - problem.t) ** 2))
-        if strength <= 0:
-            return value
-        upper = 2.0 * strength * problem._penalty()
-        pen = (upper + sp.triu(upper, k=1).T).tocsr()
-        k = len(x)
-        z = np.concatenate([x, solve(pen[k:, k:].toarray(), -(pen[k:, :k] @ x))])
-        return value + 0.5 * float(z @ (pen @ z))
+        return _rsm_objective(problem.m, problem.t, problem._prior_terms(strength)[0], x)
 
     monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)  # the path of dense periods
     calls = []
@@ -270,15 +260,19 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
     np.testing.assert_allclose(objective(problem, 10.0, x), objective(problem, 10.0, exact))
 
 
-def _huber_objective(qp, huber_s: float, x: np.ndarray) -> float:
-    """A Huber RSM's objective at factors x, its cell paces at their best for them."""
+def _rsm_objective(m, t, penalty, x: np.ndarray, huber_s: float = np.inf) -> float:
+    """The trips' loss (squares, or Huber's at δ = ``huber_s``) plus ½ zᵀ penalty z with the cell
+    paces at their best for factors x (``penalty`` None: no prior)."""
     from scipy.linalg import solve
 
     from sumo_scaling.calibration.solvers import huber_loss
 
-    pen, k = qp.penalty, qp.k
-    z = np.concatenate([x, solve(pen[k:, k:].toarray(), -(pen[k:, :k] @ x))])
-    return float(huber_loss(qp.m @ x - qp.t, huber_s).sum() + 0.5 * z @ (pen @ z))
+    value = float(huber_loss(m @ x - t, huber_s).sum())
+    if penalty is None:
+        return value
+    k = len(x)
+    z = np.concatenate([x, solve(penalty[k:, k:].toarray(), -(penalty[k:, :k] @ x))])
+    return value + 0.5 * float(z @ (penalty @ z))
 
 
 def test_huber_paths_reach_the_same_objective(midtown_net, root, monkeypatch):
@@ -301,7 +295,8 @@ def test_huber_paths_reach_the_same_objective(midtown_net, root, monkeypatch):
         exact = problem.solve_huber(strength, huber_s)
         for x in (fast, exact):
             assert np.all(x >= problem.lo) and np.all(x <= problem.hi)
-        qp = problem._huber[strength]
-        exact_value = _huber_objective(qp, huber_s, exact)
-        assert abs(_huber_objective(qp, huber_s, fast) - exact_value) <= 1e-6 * exact_value
+        pen = problem._prior_terms(strength)[0]
+        exact_value = _rsm_objective(problem.m, problem.t, pen, exact, huber_s)
+        fast_value = _rsm_objective(problem.m, problem.t, pen, fast, huber_s)
+        assert abs(fast_value - exact_value) <= 1e-6 * exact_value
     assert len(calls) == 2 and all(z is not None for z in calls)  # both certified

@@ -31,13 +31,19 @@ class Fit:
     huber_s: float = float("nan")
 
 
-def observed_fit(n_edges: int, used: np.ndarray, x: np.ndarray, strength: float = np.nan) -> Fit:
+def observed_fit(
+    n_edges: int,
+    used: np.ndarray,
+    x: np.ndarray,
+    strength: float = np.nan,
+    huber_s: float = np.nan,
+) -> Fit:
     """A Fit with factors ``x`` on the ``used`` edges and NaN elsewhere."""
     factor = np.full(n_edges, np.nan)
     factor[used] = x
     observed = np.zeros(n_edges, bool)
     observed[used] = True
-    return Fit(factor, observed, float(strength))
+    return Fit(factor, observed, float(strength), float(huber_s))
 
 
 def used_columns(a: sp.csr_matrix, free_time_s: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:

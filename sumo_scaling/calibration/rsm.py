@@ -84,18 +84,22 @@ class RsmProblem:
         self._huber: dict[float, HuberQp] = {}
         self._last: np.ndarray | None = None  # the latest solve's factors: a screening's start
 
-    def solve(self, strength: float, tol: float | None = None) -> np.ndarray:
-        """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`.
+    def solve(
+        self, strength: float, tol: float | None = None, huber_s: float = np.inf
+    ) -> np.ndarray:
+        """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`;
+        with Huber's loss at a finite δ = ``huber_s``, by :meth:`solve_huber`.
 
         With at least half as many observations as edges (where Clarabel's factorisations are
         large and the problem well posed), solved first by the certified first-order path
         (:func:`first_order_box_lsq`, to ``tol`` or :data:`FIRST_ORDER_GAP`), except SSM's exact
         fit (λ = 0 without ``tol``); otherwise, or without a certificate, by Clarabel.
         """
+        if np.isfinite(huber_s):
+            return self.solve_huber(strength, huber_s, tol)
         x = None
         if self.normal and (strength > 0 or tol is not None):
-            penalty = 2.0 * strength * self._symmetric_penalty() if strength > 0 else None
-            n_free = self._n_cells + 1 if strength > 0 else 0
+            penalty, n_free = self._prior_terms(strength)
             gap = FIRST_ORDER_GAP if tol is None else tol
             x = first_order_box_lsq(
                 self.m, self.t, self.lo, self.hi, penalty, n_free, gap, self._last
@@ -127,20 +131,23 @@ class RsmProblem:
         """Factors of the used edges at λ = ``strength`` with Huber's loss at δ = ``huber_s``
         (:class:`~.rsm_huber.HuberQp`, one per λ)."""
         if strength not in self._huber:
-            penalty = 2.0 * strength * self._symmetric_penalty() if strength > 0 else None
-            n_free = self._n_cells + 1 if strength > 0 else 0
+            penalty, n_free = self._prior_terms(strength)
             self._huber[strength] = HuberQp(self.m, self.t, self.lo, self.hi, penalty, n_free)
         return self._huber[strength].solve(huber_s, tol)
 
     def fit(self, strength: float, tol: float | None = None, huber_s: float = np.inf) -> Fit:
         """All edges' factors at λ = ``strength`` and δ = ``huber_s`` (∞: squares), unobserved
         ones filled."""
-        if np.isinf(huber_s):
-            x = self.solve(strength, tol)
-        else:
-            x = self.solve_huber(strength, huber_s, tol)
-        fit = observed_fit(self.edges.n_edges, self.used, x, strength)
-        return fill(replace(fit, huber_s=float(huber_s)), self.edges)
+        x = self.solve(strength, tol, huber_s)
+        return fill(observed_fit(self.edges.n_edges, self.used, x, strength, huber_s), self.edges)
+
+    def _prior_terms(self, strength: float) -> tuple[sp.csr_matrix | None, int]:
+        """The prior at λ = ``strength`` as the first-order path takes it: 2λ times its matrix,
+        whole, and the number of cell paces (None and 0 at λ = 0)."""
+        if strength <= 0:
+            return None, 0
+        penalty = 2.0 * strength * self._symmetric_penalty()
+        return penalty, self._n_cells + 1
 
     def _penalty(self) -> sp.csc_matrix:
         """The prior's matrix in (x, h, η), upper triangle: the prior at λ is λ zᵀ(it)z."""
@@ -194,12 +201,8 @@ def fit_rsm(
     (see :func:`~sumo_scaling.calibration.methods.fill`).
     """
     problem = RsmProblem(a, t_s, edges, kappa)
-    if np.isinf(huber_s):
-        x = problem.solve(strength, tol)
-    else:
-        x = problem.solve_huber(strength, huber_s, tol)
-    fit = observed_fit(edges.n_edges, problem.used, x, strength)
-    return replace(fit, huber_s=float(huber_s))
+    x = problem.solve(strength, tol, huber_s)
+    return observed_fit(edges.n_edges, problem.used, x, strength, huber_s)
 
 
 class InnerValidation:
@@ -209,7 +212,6 @@ class InnerValidation:
     ``5 inner_folds`` trips are left out."""
 
     def __init__(self, problems: Sequence[FitProblem], options: RsmOptions, seed: int):
-        self.options = options
         self.parts = []
         rounds = range(max(1, min(options.inner_rounds, options.inner_folds)))
         for problem in problems:

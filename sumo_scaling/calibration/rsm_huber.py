@@ -46,6 +46,7 @@ class HuberQp:
         self.penalty = sp.csr_matrix((self.k, self.k)) if penalty is None else penalty
         self.n_free = n_free
         self._qps: dict[float | None, ClarabelQp] = {}
+        self._p: sp.csc_matrix | None = None  # Clarabel's Hessian, the same for every δ
 
     def solve(self, huber_s: float, tol: float | None = None) -> np.ndarray:
         """The factors x at δ = ``huber_s``: with a prior and at least half as many observations
@@ -79,9 +80,10 @@ class HuberQp:
             )
             b = np.concatenate([self.t, -self.lo, self.hi, np.zeros(2 * n)])
             self._qps[tol] = ClarabelQp(a, b, n, 2 * k + 2 * n, "rsm", tol)
-        p = sp.block_diag(
-            [sp.triu(self.penalty), 2.0 * sp.identity(n), sp.csc_matrix((2 * n, 2 * n))],
-            format="csc",
-        )
+        if self._p is None:
+            self._p = sp.block_diag(
+                [sp.triu(self.penalty), 2.0 * sp.identity(n), sp.csc_matrix((2 * n, 2 * n))],
+                format="csc",
+            )
         q = np.concatenate([np.zeros(n_z + n), np.full(2 * n, 2.0 * huber_s)])
-        return self._qps[tol].solve(p, q, q_changes=True)[:n_z]
+        return self._qps[tol].solve(self._p, q)[:n_z]

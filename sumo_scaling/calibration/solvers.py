@@ -243,17 +243,17 @@ class ClarabelQp:
             self.settings.tol_gap_abs = self.settings.tol_gap_rel = tol
         self._solver = None
 
-    def solve(self, p, q: np.ndarray | None = None, q_changes: bool = False) -> np.ndarray:
-        """The minimiser of ½ zᵀpz + qᵀz (``q`` zero if not given; it must not change between
-        solves of one instance unless ``q_changes``)."""
+    def solve(self, p, q: np.ndarray | None = None) -> np.ndarray:
+        """The minimiser of ½ zᵀpz + qᵀz (``q`` zero if never given; a later solve without
+        ``q`` keeps the last one)."""
         import clarabel
 
         if self._solver is not None and self._solver.is_data_update_allowed():
-            if q_changes:
+            if q is None:
+                self._solver.update(P=p)
+            else:
                 self._q = q
                 self._solver.update(P=p, q=q)
-            else:
-                self._solver.update(P=p)
         else:
             self._q = np.zeros(p.shape[0]) if q is None else q
             self._solver = clarabel.DefaultSolver(
