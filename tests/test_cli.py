@@ -273,9 +273,9 @@ def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
         ("rsm_inner_folds = 1", "rsm_inner_folds must be at least 2"),
         ("rsm_stop_errors = 0", "rsm_stop_errors must be positive"),
         ('rsm_kappa = "high"', "rsm_kappa must be a number, got 'high'"),
-        ("rsm_huber_grid_s = [120, -1]", "RSM Huber deltas must be positive seconds"),
-        ('rsm_huber_grid_s = ["wide"]', "RSM Huber deltas must be positive seconds"),
-        ("rsm_huber_s = 0", "RSM Huber deltas must be positive seconds"),
+        ("rsm_huber_grid_s = [120, -1]", "Huber deltas must be positive seconds (inf: squares)"),
+        ('rsm_huber_grid_s = ["wide"]', "(inf: squares): rsm_huber_grid_s got ['wide']"),
+        ("rsm_huber_s = 0", "positive seconds (inf: squares): rsm_huber_s got 0"),
         ("rsm_window_periods = 0", "rsm_window_periods must be at least 1"),
     )
     for line, message in cases:

@@ -79,11 +79,11 @@ class CalibrationConfig:
         strengths = list(rsm.strengths) + [rsm.strength or 0.0]
         if not rsm.strengths or not all(_positive(v) or v == 0 for v in strengths):
             raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
-        huber = list(rsm.huber_grid_s) + [np.inf if rsm.huber_s is None else rsm.huber_s]
-        if not rsm.huber_grid_s or not all(_positive(v) for v in huber):
-            raise InputError(
-                f"RSM Huber deltas must be positive seconds (inf: squares), got {huber}"
-            )
+        positive_s = "RSM Huber deltas must be positive seconds (inf: squares)"
+        if not rsm.huber_grid_s or not all(_positive(v) for v in rsm.huber_grid_s):
+            raise InputError(f"{positive_s}: rsm_huber_grid_s got {list(rsm.huber_grid_s)}")
+        if rsm.huber_s is not None and not _positive(rsm.huber_s):
+            raise InputError(f"{positive_s}: rsm_huber_s got {rsm.huber_s}")
         rsm_rules = {
             "inner_folds": (rsm.inner_folds >= 2, "at least 2"),
             "inner_rounds": (rsm.inner_rounds >= 1, "at least 1"),
