@@ -131,3 +131,5 @@ def _check_numbers(obj, prefix: str) -> None:
             continue
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise InputError(f"{prefix}{f.name} must be a number, got {value!r}")
+        if f.type == "int" and value != int(value):
+            raise InputError(f"{prefix}{f.name} must be a whole number, got {value!r}")
