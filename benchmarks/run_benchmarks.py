@@ -8,7 +8,8 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
   the synthetic weekday below, its first n trips);
 - ``fit_periods``: SSM's and RSM's fit time on each real period of the March weekday scenario;
 - ``rsm_choice``: RSM's held-out accuracy and fit time on both shipped scenarios, by default, with
-  λ and δ chosen per period, and with squares and λ chosen per period;
+  the periods of a window fitted alone (μ = 0), with λ and δ chosen per period, and with squares
+  and λ chosen per period;
 - ``dense_period``: fit time per method on one dense period (70,000 trips drawn from the weekday
   08:00-08:30 trips with 150 m jitter, most with an origin-destination pair of their own);
 - ``paper``, ``month``, ``month_cluster``: synthetic weekdays (150 m jitter) end to end, all four
@@ -227,10 +228,12 @@ def bench_fit_periods(net) -> dict:
 
 def bench_rsm_choice(net) -> list[dict]:
     """RSM's held-out accuracy and fit time on both shipped scenarios (5 folds, with MFM as the
-    reference): as configured by default (Huber's δ and λ chosen per window of periods), with
-    both chosen per period, and with squares and λ chosen per period."""
+    reference): as configured by default (λ, Huber's δ and the smoothing μ chosen per window of
+    periods), with the window's periods fitted alone (μ = 0), with λ and δ chosen per period, and
+    with squares and λ chosen per period."""
     variants = {
         "default": RsmOptions(),
+        "periods alone": RsmOptions(smoothings=(0.0,)),
         "chosen per period": RsmOptions(window_periods=1),
         "squares, per period": RsmOptions(huber_grid_s=(np.inf,), window_periods=1),
     }
@@ -241,7 +244,10 @@ def bench_rsm_choice(net) -> list[dict]:
             cal = calibrate(net, trips, config, boundary=BOUNDARY)
             methods = cal.summary["methods"]
             held, mfm = methods["rsm"]["held_out"], methods["mfm"]["held_out"]
-            chosen = [str(v) for v in methods["rsm"]["huber_s"]["in_sample_per_period"]]
+            chosen = {
+                name: [str(v) for v in methods["rsm"][name]["in_sample_per_period"]]
+                for name in ("huber_s", "smoothing")
+            }
             row = {
                 "scenario": name,
                 "rsm": variant,
@@ -252,10 +258,9 @@ def bench_rsm_choice(net) -> list[dict]:
                 "held_out_p50_over_mfm": round(held["p50_s"] / mfm["p50_s"], 4),
                 "held_out_p95_min": round(held["p95_s"] / 60, 3),
                 "mfm_held_out_p50_s": mfm["p50_s"],
-                "huber_s_in_sample": {
-                    str(v): chosen.count(v) for v in sorted(set(map(str, chosen)))
-                },
             }
+            for name, values in chosen.items():
+                row[f"{name}_in_sample"] = {v: values.count(v) for v in sorted(set(values))}
             print("rsm_choice", row, flush=True)
             out.append(row)
     return out

@@ -116,7 +116,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         jobs=args.jobs,
         solvers=_parse_pairs(args.solver, "--solver", "METHOD=SOLVER"),
         cluster=args.cluster or "",
-        rsm=replace(_CAL.rsm, strength=args.rsm_strength, huber_s=args.rsm_huber_s),
+        rsm=replace(
+            _CAL.rsm,
+            strength=args.rsm_strength,
+            huber_s=args.rsm_huber_s,
+            smoothing=args.rsm_smoothing,
+        ),
         trip_filter=replace(_CAL.trip_filter, timezone=args.timezone),
     )
     cal = calibrate(
@@ -370,6 +375,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=_CAL.rsm.huber_s,
         help="fixed δ of RSM's Huber loss [s] (inf: squares; none: chosen by inner "
         "cross-validation)",
+    )
+    p.add_argument(
+        "--rsm-smoothing",
+        type=float,
+        default=_CAL.rsm.smoothing,
+        help="fixed RSM smoothing μ between neighbouring periods' edge times (0: periods "
+        "fitted alone; none: chosen by inner cross-validation)",
     )
     p.add_argument("--period-min", type=float, default=_CAL.period_min, help="ΔT_scale [min]")
     p.add_argument(

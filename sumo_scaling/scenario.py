@@ -186,7 +186,7 @@ def load_scenario(path: str | Path) -> Scenario:
     if "methods" in cal:
         cal["methods"] = tuple(cal["methods"])
     rsm = {name: cal.pop(key) for key, name in _RSM_KEYS.items() if key in cal}
-    for grid in ("strengths", "huber_grid_s"):
+    for grid in ("strengths", "huber_grid_s", "smoothings"):
         if grid in rsm and not isinstance(rsm[grid], str):
             rsm[grid] = tuple(rsm[grid])
     placement = {key: cal.pop(key) for key in _PLACEMENT_KEYS if key in cal}

@@ -277,6 +277,12 @@ def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
         ('rsm_huber_grid_s = ["wide"]', "(inf: squares): rsm_huber_grid_s got ['wide']"),
         ("rsm_huber_s = 0", "positive seconds (inf: squares): rsm_huber_s got 0"),
         ("rsm_window_periods = 0", "rsm_window_periods must be at least 1"),
+        ("rsm_smoothings = [0, -10]", "RSM smoothings must be non-negative numbers"),
+        (
+            "rsm_smoothing = -1",
+            "RSM smoothings must be non-negative numbers, got [0.0, 10.0, 100.0, -1]",
+        ),
+        ("rsm_smoothings = []", "RSM smoothings must be non-negative numbers, got []"),
         ("rsm_window_periods = 2.5", "rsm_window_periods must be a whole number, got 2.5"),
         ("folds = 2.5", "folds must be a whole number, got 2.5"),
     )

@@ -227,7 +227,8 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
     λ = 0 at the inner fits' tolerance, reach the exact solver's objective within their gap
     (1e-6 relative for RSM's fits); without a certificate, the exact solver's optimum is used."""
     from sumo_scaling.calibration import solvers
-    from sumo_scaling.calibration.rsm import INNER_TOL, RsmProblem
+    from sumo_scaling.calibration.rsm import RsmProblem
+    from sumo_scaling.calibration.rsm_choice import INNER_TOL
 
     def objective(problem: RsmProblem, strength: float, x: np.ndarray) -> float:
         return _rsm_objective(problem.m, problem.t, problem._prior_terms(strength)[0], x)

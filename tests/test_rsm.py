@@ -10,13 +10,8 @@ from sumo_scaling.calibration.config import CalibrationConfig
 from sumo_scaling.calibration.methods import fill, fit_edges
 from sumo_scaling.calibration.pipeline import calibrate
 from sumo_scaling.calibration.problem import EdgeTerms, FitProblem
-from sumo_scaling.calibration.rsm import (
-    RsmOptions,
-    choose_rsm,
-    choose_strength,
-    fit_rsm,
-    inner_scores,
-)
+from sumo_scaling.calibration.rsm import RsmOptions, fit_rsm
+from sumo_scaling.calibration.rsm_choice import choose_rsm, choose_strength, inner_scores
 from sumo_scaling.core.network import load_network
 
 
@@ -179,19 +174,39 @@ def test_huber_loss_resists_trips_with_the_meter_left_running(big_grid):
 
 def test_huber_choice_is_fixed_by_the_options(big_grid):
     _, problem = _period(big_grid, 300, 0.05, 5)
-    strength, huber_s = choose_rsm([problem], RsmOptions(strength=10.0, huber_s=120.0))
-    assert (strength, huber_s) == (10.0, 120.0)
-    strength, huber_s = choose_rsm([problem], RsmOptions(huber_grid_s=(np.inf,)))
+    fixed = RsmOptions(strength=10.0, huber_s=120.0, smoothing=10.0)
+    assert choose_rsm([problem], fixed) == (10.0, 120.0, 10.0)
+    strength, huber_s, _ = choose_rsm([problem], RsmOptions(huber_grid_s=(np.inf,)))
     assert huber_s == np.inf and strength == choose_strength(problem)
 
 
 def test_windows_are_runs_of_consecutive_periods():
     from sumo_scaling.calibration.fitting import rsm_windows
 
+    def periods(windows):
+        return [list(window.periods) for window in windows]
+
     begin_s = np.array([0.0, 1800.0, 3600.0, 9000.0, 10800.0, 12600.0])
-    assert rsm_windows(begin_s, 1800.0, 2) == [[0, 1], [2], [3, 4], [5]]
-    assert rsm_windows(begin_s, 1800.0, 6) == [[0, 1, 2], [3, 4, 5]]
-    assert rsm_windows(begin_s, 1800.0, 1) == [[p] for p in range(6)]
+    assert periods(rsm_windows(begin_s, 1800.0, 2)) == [[0, 1], [2], [3, 4], [5]]
+    assert periods(rsm_windows(begin_s, 1800.0, 6)) == [[0, 1, 2], [3, 4, 5]]
+    assert periods(rsm_windows(begin_s, 1800.0, 1)) == [[p] for p in range(6)]
+    # a pooled day: the last period precedes the first
+    day = np.arange(8) * 10800.0
+    assert periods(rsm_windows(day, 10800.0, 4, 86400.0)) == [[6, 7, 0, 1], [2, 3, 4, 5]]
+    whole = rsm_windows(day, 10800.0, 8, 86400.0)
+    assert whole[0].cyclic and whole[0].pairs([True] * 8)[-1] == (7, 0)
+    assert not rsm_windows(day, 10800.0, 8)[0].cyclic  # calendar days do not wrap
+    evening_and_morning = day[[0, 1, 5, 6, 7]]
+    assert periods(rsm_windows(evening_and_morning, 10800.0, 6, 86400.0)) == [[2, 3, 4, 0, 1]]
+    # a period missing from a fold breaks its pairs
+    assert whole[0].pairs([True, False] + [True] * 6) == [
+        (1, 2),
+        (2, 3),
+        (3, 4),
+        (4, 5),
+        (5, 6),
+        (6, 0),
+    ]
 
 
 def test_a_window_shares_its_choice_and_records_it(big_grid, tmp_path):
@@ -204,7 +219,73 @@ def test_a_window_shares_its_choice_and_records_it(big_grid, tmp_path):
     summary = calibrate(net, path, cfg).summary
     rsm = summary["methods"]["rsm"]
     assert summary["n_periods"] == 4
-    for name in ("strength", "huber_s"):
+    for name in ("strength", "huber_s", "smoothing"):
         assert len(set(map(str, rsm[name]["in_sample_per_period"]))) == 1, rsm
         assert rsm[name]["held_out_folds_median"] is not None
     json.dumps(summary, allow_nan=False)  # δ = ∞ is written as "inf"
+
+
+def _window(grid_file, n, seeds, noise=0.12):
+    """Periods of ``n`` trips each (one per seed) of one smooth city, as one window."""
+    from sumo_scaling.calibration.rsm import RsmProblem
+    from sumo_scaling.calibration.rsm_window import WindowRsm
+
+    periods = [_period(grid_file, n, noise, seed)[1] for seed in seeds]
+    parts = [RsmProblem(*p.averaged(), p.edges, 0.1) for p in periods]
+    return WindowRsm(parts, [(i, i + 1) for i in range(len(seeds) - 1)])
+
+
+def test_smoothing_shares_edge_times_between_neighbouring_periods(big_grid):
+    net = load_network(big_grid)
+    window = _window(big_grid, 60, (31, 32, 33))
+    true, free = _smooth_factors(net), window.parts[0].edges.free_time_s
+
+    def edge_time_error(fits):
+        return np.median(
+            np.concatenate([np.abs(f.factor - true)[f.observed] * free[f.observed] for f in fits])
+        )
+
+    alone, smoothed = window.fits(10.0), window.fits(10.0, smoothing=100.0)
+    assert [f.smoothing for f in alone + smoothed] == [0.0] * 3 + [100.0] * 3
+    assert edge_time_error(smoothed) < 0.9 * edge_time_error(alone)
+    # a strong μ gives the edges both neighbours observe one time
+    tied = window.fits(10.0, smoothing=1e6)
+    both = tied[0].observed & tied[1].observed
+    assert both.sum() > 20
+    np.testing.assert_allclose(tied[0].factor[both], tied[1].factor[both], rtol=1e-3)
+    # no smoothing without a prior, or without neighbours
+    assert [f.smoothing for f in window.fits(0.0, smoothing=100.0)] == [0.0] * 3
+
+
+def test_joint_fit_reaches_the_exact_objective(big_grid, monkeypatch):
+    """The window's joint fit by the certified first-order path and by Clarabel reach one
+    objective within 1e-6, with squares and with Huber's loss."""
+    from sumo_scaling.calibration import rsm_huber
+    from sumo_scaling.calibration.solvers import huber_loss
+
+    window = _window(big_grid, 300, (41, 42, 43))
+    m, t, lo, hi, prior, coupling, n_free = window._stack()
+    assert m.shape[0] > 0.5 * m.shape[1]  # the first-order path's case
+    calls = []
+    real = rsm_huber.first_order_box_lsq
+    monkeypatch.setattr(
+        rsm_huber, "first_order_box_lsq", lambda *a, **k: calls.append(z := real(*a, **k)) or z
+    )
+
+    def objective(x, strength, huber_s, smoothing):
+        from scipy.linalg import solve
+
+        penalty = (2.0 * strength * prior + smoothing * coupling).tocsr()
+        k = len(x)
+        z = np.concatenate([x, solve(penalty[k:, k:].toarray(), -(penalty[k:, :k] @ x))])
+        return float(huber_loss(m @ x - t, huber_s).sum()) + 0.5 * float(z @ (penalty @ z))
+
+    for huber_s in (np.inf, 120.0):
+        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: True)
+        fast = np.concatenate(window.solve(100.0, huber_s, 10.0))
+        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: False)
+        exact = np.concatenate(window.solve(100.0, huber_s, 10.0))
+        assert np.all(fast >= lo) and np.all(fast <= hi)
+        value, best = objective(fast, 100.0, huber_s, 10.0), objective(exact, 100.0, huber_s, 10.0)
+        assert abs(value - best) <= 1e-6 * best, (huber_s, value, best)
+    assert sum(z is not None for z in calls) >= 1  # certified

@@ -75,10 +75,13 @@ class CalibrationConfig:
             self.rsm,
             strengths=tuple(self.rsm.strengths),
             huber_grid_s=tuple(self.rsm.huber_grid_s),
+            smoothings=tuple(self.rsm.smoothings),
         )
-        strengths = list(rsm.strengths) + [rsm.strength or 0.0]
-        if not rsm.strengths or not all(_positive(v) or v == 0 for v in strengths):
-            raise InputError(f"RSM strengths must be non-negative numbers, got {strengths}")
+        for name in ("strength", "smoothing"):  # λ and μ: a grid and a fixed value
+            grid, fixed = getattr(rsm, f"{name}s"), getattr(rsm, name)
+            values = list(grid) + ([] if fixed is None else [fixed])
+            if not grid or not all(_positive(v) or v == 0 for v in values):
+                raise InputError(f"RSM {name}s must be non-negative numbers, got {values}")
         positive_s = "RSM Huber deltas must be positive seconds (inf: squares)"
         if not rsm.huber_grid_s or not all(_positive(v) for v in rsm.huber_grid_s):
             raise InputError(f"{positive_s}: rsm_huber_grid_s got {list(rsm.huber_grid_s)}")

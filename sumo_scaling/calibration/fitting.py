@@ -19,7 +19,9 @@ from ..core.cluster import map_tasks
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
-from .rsm import RsmOptions, RsmProblem, choose_rsm
+from .rsm import RsmOptions, RsmProblem
+from .rsm_choice import choose_rsm
+from .rsm_window import WindowRsm
 from .solvers import FitError
 
 #: Relative cost per method (the fit benchmark), to start the longest jobs first.
@@ -50,26 +52,24 @@ def fit_rsm_window(
     rsm: RsmOptions = RsmOptions(),
     seed: int = 1,
     ssm: Sequence[Fit | None] | None = None,
+    pairs: Sequence[tuple[int, int]] = (),
 ) -> list[Fit]:
-    """RSM of a window of periods: λ and δ chosen on all of their trips (:func:`choose_rsm`),
-    then each period fitted alone; ``ssm``: each period's SSM fit by Clarabel, or None."""
-    strength, huber_s = choose_rsm(problems, rsm, seed)
-    fits = []
-    for problem, ssm_fit in zip(problems, ssm or [None] * len(problems)):
-        if strength <= 0 and np.isinf(huber_s) and ssm_fit is not None:
-            fits.append(Fit(ssm_fit.factor, ssm_fit.observed, 0.0, np.inf))
-            continue
-        a_avg, t_avg = problem.averaged()
-        rsm_problem = RsmProblem(a_avg, t_avg, problem.edges, rsm.kappa)
-        fits.append(rsm_problem.fit(strength, huber_s=huber_s))
-    return fits
+    """RSM of a window of periods with neighbours ``pairs`` (positions in ``problems``): λ, δ
+    and μ chosen on all of their trips (:func:`~.rsm_choice.choose_rsm`), then the periods
+    fitted jointly (:class:`~.rsm_window.WindowRsm`; alone at μ = 0); ``ssm``: each period's SSM
+    fit by Clarabel, RSM's own at λ = 0 with squares, or None."""
+    strength, huber_s, smoothing = choose_rsm(problems, rsm, seed, pairs)
+    if strength <= 0 and np.isinf(huber_s) and ssm and all(fit is not None for fit in ssm):
+        return [Fit(fit.factor, fit.observed, 0.0, np.inf, 0.0) for fit in ssm]
+    parts = [RsmProblem(*problem.averaged(), problem.edges, rsm.kappa) for problem in problems]
+    return WindowRsm(parts, pairs).fits(strength, huber_s, smoothing)
 
 
 @dataclass(frozen=True)
 class FitJob:
     """Fits of ``methods`` on the trips ``rows`` of each of ``periods`` in one fold (fold -1: all
     of the periods' trips): several periods for RSM's window, one for the others; ``nnz``: their
-    routes' nonzeros, for the cost."""
+    routes' nonzeros, for the cost; ``pairs``: neighbouring periods, by position."""
 
     periods: tuple[int, ...]
     fold: int
@@ -77,6 +77,7 @@ class FitJob:
     solvers: tuple[str, ...]
     rows: tuple[np.ndarray, ...]
     nnz: int
+    pairs: tuple[tuple[int, int], ...] = ()
 
     def cost(self) -> float:
         return self.nnz * sum(_COST[m] for m in self.methods)
@@ -119,14 +120,24 @@ class FitRunner:
 
     def run(self, task: FitTask, edges: EdgeTerms) -> list[FitResult]:
         """The job's fits, method by method and period by period; RSM reuses SSM's fits when
-        it chooses λ = 0 with squares."""
+        it chooses λ = 0 with squares.
+
+        BLAS runs on one thread: jobs run in parallel, and L-BFGS-B's many small BLAS calls
+        are several times slower when their threads contend for the cores (benchmark).
+        """
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1, user_api="blas"):
+            return self._run(task, edges)
+
+    def _run(self, task: FitTask, edges: EdgeTerms) -> list[FitResult]:
         job, problems = task.job, task.problems(edges)
         out: list[FitResult] = []
         ssm: list[Fit | None] = [None] * len(problems)
         for method, solver in zip(job.methods, job.solvers):
             try:
                 if method == "rsm":
-                    fits = fit_rsm_window(problems, self.rsm, self.seed, ssm)
+                    fits = fit_rsm_window(problems, self.rsm, self.seed, ssm, job.pairs)
                 else:
                     fits = [fit_period(method, problem, solver) for problem in problems]
             except (FitError, ValueError, ArithmeticError) as exc:
@@ -138,21 +149,52 @@ class FitRunner:
         return out
 
 
-def rsm_windows(begin_s: np.ndarray, period_s: float, window_periods: int) -> list[list[int]]:
+@dataclass(frozen=True)
+class Window:
+    """Consecutive periods fitted together by RSM, in time order; ``cyclic``: the last
+    neighbours the first (a whole pooled day)."""
+
+    periods: tuple[int, ...]
+    cyclic: bool = False
+
+    def pairs(self, present: Sequence[bool]) -> list[tuple[int, int]]:
+        """Neighbouring positions among the ``present`` ones, numbered among those alone."""
+        at = np.cumsum(present) - 1
+        n = len(self.periods)
+        ends = [(i, i + 1) for i in range(n - 1)] + ([(n - 1, 0)] if self.cyclic else [])
+        return [(int(at[i]), int(at[j])) for i, j in ends if present[i] and present[j]]
+
+
+def rsm_windows(
+    begin_s: np.ndarray, period_s: float, window_periods: int, day_s: float | None = None
+) -> list[Window]:
     """Periods in windows of up to ``window_periods`` consecutive ones (a gap of a period or
-    more without trips starts a new window)."""
-    windows: list[list[int]] = []
+    more without trips starts a new window). With ``day_s`` (a pooled day), the day's last
+    period precedes its first: a whole day of periods is a cycle, cut so that one window
+    spans midnight, and otherwise the evening's run continues into the morning's."""
+    runs: list[list[int]] = []
     for p, begin in enumerate(begin_s):
-        last = windows[-1] if windows else None
-        if (
-            last is not None
-            and len(last) < window_periods
-            and begin - begin_s[last[-1]] <= period_s * (1 + 1e-9)
-        ):
-            last.append(p)
+        if runs and begin - begin_s[runs[-1][-1]] <= period_s * (1 + 1e-9):
+            runs[-1].append(p)
         else:
-            windows.append([p])
-    return windows
+            runs.append([p])
+    wraps = (
+        day_s is not None
+        and len(runs)
+        and (begin_s[0] + day_s - begin_s[-1] <= period_s * (1 + 1e-9))
+    )
+    if wraps and len(runs) == 1:
+        run, w = runs[0], min(window_periods, len(runs[0]))
+        if w == len(run):
+            return [Window(tuple(run), cyclic=len(run) > 2)]
+        runs = [run[len(run) - w // 2 :] + run[: len(run) - w // 2]]
+    elif wraps:
+        runs = [runs[-1] + runs[0]] + runs[1:-1]
+    return [
+        Window(tuple(run[i : i + window_periods]))
+        for run in runs
+        for i in range(0, len(run), window_periods)
+    ]
 
 
 def plan_jobs(
@@ -162,7 +204,7 @@ def plan_jobs(
     folds: int,
     methods: Sequence[str],
     solvers: dict[str, str],
-    windows: Sequence[Sequence[int]] | None = None,
+    windows: Sequence[Window] | None = None,
 ) -> list[FitJob]:
     """Every (period, fold) job of every method, and RSM's by (window, fold), largest first.
 
@@ -172,24 +214,28 @@ def plan_jobs(
     groups = [(m,) for m in methods]
     if {"ssm", "rsm"} <= set(methods) and solvers["ssm"] == "clarabel":
         groups = [g for g in groups if g[0] not in ("ssm", "rsm")] + [("ssm", "rsm")]
-    singles = [[p] for p in range(len(rows_of_period))]
+    singles = [Window((p,)) for p in range(len(rows_of_period))]
     row_nnz = np.diff(problem.routes.indptr)
     jobs = []
     for group in groups:
         for window in windows if windows is not None and "rsm" in group else singles:
             for f in range(-1, folds):
                 # the window's periods with trips to fit and, in a fold, trips to predict
-                periods, train = [], []
-                for p in window:
-                    rows = rows_of_period[p]
-                    kept = rows if f < 0 else rows[fold_of_trip[rows] != f]
-                    if len(kept) and (f < 0 or len(kept) < len(rows)):
-                        periods.append(p)
-                        train.append(kept)
-                if periods:
+                kept = [
+                    rows if f < 0 else rows[fold_of_trip[rows] != f]
+                    for rows in (rows_of_period[p] for p in window.periods)
+                ]
+                present = [
+                    len(k) > 0 and (f < 0 or len(k) < len(rows_of_period[p]))
+                    for p, k in zip(window.periods, kept)
+                ]
+                if any(present):
+                    periods = tuple(p for p, ok in zip(window.periods, present) if ok)
+                    train = tuple(k for k, ok in zip(kept, present) if ok)
                     solver = tuple(solvers[m] for m in group)
                     nnz = int(sum(row_nnz[r].sum() for r in train))
-                    jobs.append(FitJob(tuple(periods), f, group, solver, tuple(train), nnz))
+                    pairs = tuple(window.pairs(present))
+                    jobs.append(FitJob(periods, f, group, solver, train, nnz, pairs))
     jobs.sort(key=lambda job: (-job.cost(), job.methods, job.periods, job.fold))
     return jobs
 

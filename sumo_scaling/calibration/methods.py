@@ -21,14 +21,15 @@ from .solvers import DEFAULT_SOLVER, SOLVERS, solve_absolute, solve_squares
 class Fit:
     """Factors of one period: ``factor`` for every edge, ``observed`` where a route used it.
 
-    ``strength`` is RSM's regularisation strength λ and ``huber_s`` its Huber loss's δ (∞:
-    squares); NaN for the other methods.
+    ``strength`` is RSM's regularisation strength λ, ``huber_s`` its Huber loss's δ (∞:
+    squares) and ``smoothing`` its μ between neighbouring periods; NaN for the other methods.
     """
 
     factor: np.ndarray
     observed: np.ndarray
     strength: float = float("nan")
     huber_s: float = float("nan")
+    smoothing: float = float("nan")
 
 
 def observed_fit(
@@ -37,13 +38,14 @@ def observed_fit(
     x: np.ndarray,
     strength: float = np.nan,
     huber_s: float = np.nan,
+    smoothing: float = np.nan,
 ) -> Fit:
     """A Fit with factors ``x`` on the ``used`` edges and NaN elsewhere."""
     factor = np.full(n_edges, np.nan)
     factor[used] = x
     observed = np.zeros(n_edges, bool)
     observed[used] = True
-    return Fit(factor, observed, float(strength), float(huber_s))
+    return Fit(factor, observed, float(strength), float(huber_s), float(smoothing))
 
 
 def used_columns(a: sp.csr_matrix, free_time_s: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:

@@ -20,7 +20,7 @@ import scipy.sparse as sp
 
 from ..core import placement
 from ..core.accuracy import error_stats
-from ..core.clock import seconds_of_day
+from ..core.clock import DAY_S, seconds_of_day
 from ..core.cluster import connect
 from ..core.errors import InputError
 from ..core.network import Network, load_network
@@ -108,7 +108,8 @@ def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> 
     problem = FitProblem(placed.route_matrix, trips.duration_s.to_numpy(), placed.od_key, edges)
     rows_of = [np.flatnonzero(p_of_trip == p) for p in range(len(begin_s))]
     solvers = {m: config.solver(m) for m in config.methods}
-    windows = rsm_windows(begin_s, config.period_min * 60.0, config.rsm.window_periods)
+    day_s = None if config.pool == "none" else DAY_S
+    windows = rsm_windows(begin_s, config.period_min * 60.0, config.rsm.window_periods, day_s)
     jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers, windows)
     runner = FitRunner(config.rsm, config.seed + 1)
     fits, failures = _collect(jobs, runner, problem, config, progress, client)
@@ -237,7 +238,7 @@ def _evaluate(
         summary[method] = {"in_sample": error_stats(in_s, dur), "held_out": error_stats(held, dur)}
         if method == "rsm":
             held_fits = [fit for (m, _, f), fit in fits.items() if m == method and f >= 0]
-            for name in ("strength", "huber_s"):
+            for name in ("strength", "huber_s", "smoothing"):
                 summary[method][name] = _chosen(name, in_sample, held_fits)
         failed = [
             {"period_begin_s": float(begin_s[p]), "fold": f, "error": msg, "fallback": "mfm"}

@@ -1,18 +1,16 @@
 """RSM, regularised scaling: SSM's bounds, a hierarchical pace prior of strength λ and Huber's
-loss of the trips (δ; ∞: SSM's squares), both chosen by inner cross-validation on the training
-trips of a window of periods."""
+loss of the trips (δ; ∞: SSM's squares), on one period's trips; fitted jointly over a window of
+periods in :mod:`.rsm_window`, its choices made in :mod:`.rsm_choice`."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
-from .evaluation import assign_folds
 from .methods import Fit, fill, observed_fit, used_columns
-from .problem import EdgeTerms, FitProblem, average_by_key
+from .problem import EdgeTerms
 from .rsm_huber import HuberQp, pace_prior
 from .solvers import (
     FIRST_ORDER_GAP,
@@ -27,18 +25,16 @@ from .solvers import (
     use_normal_equations,
 )
 
-#: Duality-gap tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense
-#: periods of a Manhattan weekday, with about a fifth fewer solver iterations.
-INNER_TOL = 1e-4
-
 
 @dataclass(frozen=True)
 class RsmOptions:
     """RSM's choices: the λ grid searched by inner cross-validation, or one fixed λ; likewise
-    the Huber loss's δ in seconds (``huber_grid_s``, ``huber_s``; ∞: squares).
+    the Huber loss's δ in seconds (``huber_grid_s``, ``huber_s``; ∞: squares) and the smoothing
+    μ between neighbouring periods (``smoothings``, ``smoothing``; 0: periods fitted alone).
 
-    λ and δ are chosen per window of ``window_periods`` consecutive periods, on the validation
-    trips of all of them (see :func:`choose_rsm`). ``kappa`` weighs the cell level (cell paces
+    A window of ``window_periods`` consecutive periods is fitted jointly (see
+    :mod:`.rsm_window`), and λ, δ and μ are chosen for it on the validation trips of all of
+    its periods (see :func:`~.rsm_choice.choose_rsm`). ``kappa`` weighs the cell level (cell paces
     toward one network pace) against the edge level (edge times toward their cell's pace);
     ``inner_folds`` splits each period's training trips, of which the first ``inner_rounds``
     are held out in turn (1: one validation split, the cheapest). λ is walked from weak to
@@ -51,6 +47,8 @@ class RsmOptions:
     strength: float | None = None
     huber_grid_s: tuple[float, ...] = (60.0, 120.0, 240.0, np.inf)
     huber_s: float | None = None
+    smoothings: tuple[float, ...] = (0.0, 10.0, 100.0)
+    smoothing: float | None = None
     window_periods: int = 6
     kappa: float = 0.1
     inner_folds: int = 2
@@ -138,16 +136,26 @@ class RsmProblem:
     def fit(self, strength: float, tol: float | None = None, huber_s: float = np.inf) -> Fit:
         """All edges' factors at λ = ``strength`` and δ = ``huber_s`` (∞: squares), unobserved
         ones filled."""
-        x = self.solve(strength, tol, huber_s)
-        return fill(observed_fit(self.edges.n_edges, self.used, x, strength, huber_s), self.edges)
+        return self.filled(self.solve(strength, tol, huber_s), strength, huber_s)
+
+    def filled(self, x: np.ndarray, strength: float, huber_s: float, smoothing: float = 0.0):
+        """The Fit of the used edges' factors ``x`` found at λ, δ and μ, unobserved edges
+        filled."""
+        fit = observed_fit(self.edges.n_edges, self.used, x, strength, huber_s, smoothing)
+        return fill(fit, self.edges)
+
+    def prior(self) -> tuple[sp.csr_matrix, int]:
+        """The prior's matrix in (x, h, η), whole (the prior at λ is λ zᵀ(it)z), and the number
+        of cell paces h and η."""
+        return self._symmetric_penalty(), self._n_cells + 1
 
     def _prior_terms(self, strength: float) -> tuple[sp.csr_matrix | None, int]:
         """The prior at λ = ``strength`` as the first-order path takes it: 2λ times its matrix,
         whole, and the number of cell paces (None and 0 at λ = 0)."""
         if strength <= 0:
             return None, 0
-        penalty = 2.0 * strength * self._symmetric_penalty()
-        return penalty, self._n_cells + 1
+        prior, n_free = self.prior()
+        return 2.0 * strength * prior, n_free
 
     def _penalty(self) -> sp.csc_matrix:
         """The prior's matrix in (x, h, η), upper triangle: the prior at λ is λ zᵀ(it)z."""
@@ -202,105 +210,4 @@ def fit_rsm(
     """
     problem = RsmProblem(a, t_s, edges, kappa)
     x = problem.solve(strength, tol, huber_s)
-    return observed_fit(edges.n_edges, problem.used, x, strength, huber_s)
-
-
-class InnerValidation:
-    """Inner validation splits of the trips of a window's periods (each period's first
-    ``inner_rounds`` of ``inner_folds`` folds held out in turn): the median absolute error over
-    the validation trips of all of them, of RSM at any (λ, δ). Periods with fewer than
-    ``5 inner_folds`` trips are left out."""
-
-    def __init__(self, problems: Sequence[FitProblem], options: RsmOptions, seed: int):
-        self.parts = []
-        rounds = range(max(1, min(options.inner_rounds, options.inner_folds)))
-        for problem in problems:
-            if len(problem) < 5 * options.inner_folds:
-                continue
-            a, t_s = problem.routes, problem.duration_s
-            folds = assign_folds(np.zeros(len(t_s), np.int64), options.inner_folds, seed)
-            splits = []
-            for f in rounds:
-                train = folds != f
-                a_avg, t_avg = average_by_key(a[train], t_s[train], problem.od_key[train])
-                splits.append((folds == f, RsmProblem(a_avg, t_avg, problem.edges, options.kappa)))
-            self.parts.append((problem, folds < len(rounds), splits))
-        self.n = sum(int(validated.sum()) for _, validated, _ in self.parts)
-
-    def score(self, strength: float, huber_s: float = np.inf) -> float:
-        """Median absolute error of the validation trips at λ = ``strength``, δ = ``huber_s``."""
-        errors = []
-        for problem, validated, splits in self.parts:
-            a, t_s, edges = problem.routes, problem.duration_s, problem.edges
-            err = np.empty(len(t_s))
-            for test, split in splits:
-                fit = split.fit(strength, INNER_TOL, huber_s)
-                err[test] = np.abs(a[test] @ (fit.factor * edges.free_time_s) - t_s[test])
-            errors.append(err[validated])
-        return float(np.median(np.concatenate(errors)))
-
-
-def inner_scores(
-    problem: FitProblem, options: RsmOptions = RsmOptions(), seed: int = 1
-) -> tuple[dict[float, float], int]:
-    """Median absolute error on the inner validation trips of each λ walked, weak to strong,
-    with squares (δ = ∞).
-
-    Returns the scores and the number of validation trips (see :class:`RsmOptions` for the
-    walk and its stop).
-    """
-    inner = InnerValidation([problem], options, seed)
-    scores = _strength_walk(inner, options.strengths, options.stop_errors, np.inf)
-    return {strength: score for (strength, _), score in scores.items()}, inner.n
-
-
-def _strength_walk(
-    inner: InnerValidation, strengths: Sequence[float], stop_errors: float, huber_s: float
-) -> dict[tuple[float, float], float]:
-    """Scores by (λ, δ) of the λ walked from weak to strong at δ = ``huber_s``, until one has
-    risen ``stop_errors`` standard errors (relative ``1/sqrt(n)`` each) above the best."""
-    clearly_worse = 1.0 + stop_errors / np.sqrt(inner.n)
-    scores: dict[tuple[float, float], float] = {}
-    previous = np.inf
-    for strength in sorted(strengths):
-        score = scores[(float(strength), float(huber_s))] = inner.score(strength, huber_s)
-        if score > previous and score > min(scores.values()) * clearly_worse:
-            break
-        previous = score
-    return scores
-
-
-def choose_strength(
-    problem: FitProblem, options: RsmOptions = RsmOptions(), seed: int = 1
-) -> float:
-    """λ of the grid chosen by inner cross-validation on these trips, with squares
-    (:func:`choose_rsm` of this one period with δ = ∞)."""
-    return choose_rsm([problem], replace(options, huber_s=np.inf), seed)[0]
-
-
-def choose_rsm(
-    problems: Sequence[FitProblem], options: RsmOptions = RsmOptions(), seed: int = 1
-) -> tuple[float, float]:
-    """λ and δ of a window of periods, chosen by inner cross-validation on their trips (each
-    unless fixed in ``options``).
-
-    The score is the median absolute error over the validation trips of all the window's
-    periods: pooled, it is steadier than any one period's. λ first: the walk of the grid
-    (:func:`_strength_walk`) with the largest δ (squares unless δ is fixed); then each other δ
-    at the best λ; the least score wins (λ = 0 stays with squares, SSM's loss). When no period
-    has enough trips to split, the strongest λ and the largest δ.
-    """
-    strengths = options.strengths if options.strength is None else (options.strength,)
-    deltas = options.huber_grid_s if options.huber_s is None else (options.huber_s,)
-    deltas = sorted(map(float, deltas), reverse=True)
-    if len(strengths) == 1 and len(deltas) == 1:
-        return float(strengths[0]), deltas[0]
-    inner = InnerValidation(problems, options, seed)
-    if inner.n == 0:
-        return float(max(strengths)), deltas[0]
-    scores = _strength_walk(inner, strengths, options.stop_errors, deltas[0])
-    strength = min(scores, key=lambda pair: (scores[pair], -pair[0]))[0]
-    if strength > 0:
-        for huber_s in deltas[1:]:
-            scores[(strength, huber_s)] = inner.score(strength, huber_s)
-    return min(scores, key=lambda pair: (scores[pair], -pair[0], -pair[1]))
+    return observed_fit(edges.n_edges, problem.used, x, strength, huber_s, 0.0)

@@ -8,7 +8,17 @@ import numpy as np
 import scipy.sparse as sp
 
 from .problem import EdgeTerms
-from .solvers import FIRST_ORDER_GAP, ClarabelQp, first_order_box_lsq, use_normal_equations
+from .solvers import (
+    FIRST_ORDER_GAP,
+    SCREEN_FROM,
+    ClarabelQp,
+    bounds_qp,
+    first_order_box_lsq,
+    normal_equations,
+    residual_qp,
+    screened_box_qp,
+    use_normal_equations,
+)
 
 
 def pace_prior(edges: EdgeTerms, used: np.ndarray, kappa: float) -> tuple[sp.csc_matrix, int]:
@@ -35,10 +45,11 @@ def pace_prior(edges: EdgeTerms, used: np.ndarray, kappa: float) -> tuple[sp.csc
 
 
 class HuberQp:
-    """RSM with Huber's loss on one set of averaged trips, at one λ, for any δ:
+    """RSM with Huber's loss on one set of averaged trips, at one λ, for any δ (∞: squares):
     min Σ_c huber_δ((m x − t)_c) + ½ zᵀ ``penalty`` z over lo <= x <= hi, in z = (x, the cells'
-    paces h and η: ``n_free`` unbounded variables). ``penalty`` (whole) is 2λ times the prior,
-    or None for λ = 0. Exact solves of one tolerance share one Clarabel setup."""
+    paces h and η: ``n_free`` unbounded variables). ``penalty`` (whole) is 2λ times the prior
+    (and any other quadratic penalty), or None for λ = 0. Exact Huber solves of one tolerance
+    share one Clarabel setup."""
 
     def __init__(self, m, t, lo, hi, penalty: sp.csr_matrix | None, n_free: int):
         self.m, self.t, self.lo, self.hi = m, t, lo, hi
@@ -48,20 +59,53 @@ class HuberQp:
         self._qps: dict[float | None, ClarabelQp] = {}
         self._p: sp.csc_matrix | None = None  # Clarabel's Hessian, the same for every δ
 
-    def solve(self, huber_s: float, tol: float | None = None) -> np.ndarray:
-        """The factors x at δ = ``huber_s``: with a prior and at least half as many observations
-        as edges, by the certified first-order path to ``tol`` (else :data:`FIRST_ORDER_GAP`);
-        otherwise, or without a certificate, exactly by Clarabel."""
+    def solve(
+        self,
+        huber_s: float,
+        tol: float | None = None,
+        x0: np.ndarray | None = None,
+        first_order: bool | None = None,
+    ) -> np.ndarray:
+        """The factors x at δ = ``huber_s``: with a prior and (unless ``first_order`` says) at
+        least half as many observations as edges, by the certified first-order path to ``tol``
+        (else :data:`FIRST_ORDER_GAP`) from ``x0`` (Newton steps first: ``x0`` is taken to be
+        close); otherwise, or without a certificate, exactly by Clarabel."""
         z = None
-        if self.n_free and use_normal_equations(self.m):
-            huber = np.full(len(self.t), float(huber_s))
+        if first_order is None:
+            first_order = use_normal_equations(self.m)
+        if self.n_free and first_order:
+            huber = None if np.isinf(huber_s) else np.full(len(self.t), float(huber_s))
             gap = FIRST_ORDER_GAP if tol is None else tol
             z = first_order_box_lsq(
-                self.m, self.t, self.lo, self.hi, self.penalty, self.n_free, gap, None, huber
+                self.m,
+                self.t,
+                self.lo,
+                self.hi,
+                self.penalty,
+                self.n_free,
+                gap,
+                x0,
+                huber,
+                close=x0 is not None,
             )
         if z is None:
-            z = self._clarabel(huber_s, tol)
+            z = self._clarabel(huber_s, tol) if np.isfinite(huber_s) else self._squares(tol, x0)
         return np.clip(z[: self.k], self.lo, self.hi)
+
+    def _squares(self, tol: float | None, x0: np.ndarray | None) -> np.ndarray:
+        """z by Clarabel with squares: on the normal equations (screened with many edges), else
+        with the residuals r = m x − t as variables."""
+        n, k, n_free = len(self.t), self.k, self.n_free
+        penalty = sp.triu(self.penalty, format="csc")
+        if use_normal_equations(self.m):
+            p_x, q_x = normal_equations(self.m, self.t)
+            p = penalty + sp.block_diag([p_x, sp.csc_matrix((n_free, n_free))], format="csc")
+            q = np.concatenate([q_x, np.zeros(n_free)])
+            if k >= SCREEN_FROM:
+                return screened_box_qp(p, q, self.lo, self.hi, "rsm", n_free, tol, x0)
+            return bounds_qp(self.lo, self.hi, "rsm", n_free, tol).solve(p, q)
+        p = sp.block_diag([penalty, 2.0 * sp.identity(n)], format="csc")
+        return residual_qp(self.m, self.t, self.lo, self.hi, "rsm", n_free, tol).solve(p)
 
     def _clarabel(self, huber_s: float, tol: float | None) -> np.ndarray:
         """z by Clarabel, with residuals u + v⁺ − v⁻ = m x − t costing u² + 2δ(v⁺ + v⁻)."""

@@ -50,6 +50,9 @@ POLISH_STEPS = 3
 POLISH_CG_ITERATIONS = 200
 #: Halvings of a Newton step that does not lower F before the polish gives up.
 POLISH_HALVINGS = 8
+#: Newton steps tried before L-BFGS-B from a close start (a window's joint fit from its periods'
+#: own fits): about twice as fast there (benchmark).
+WARM_NEWTON_STEPS = 10
 
 
 def huber_loss(r: np.ndarray, huber_s) -> np.ndarray:
@@ -353,6 +356,7 @@ def first_order_box_lsq(
     rel_gap: float = FIRST_ORDER_GAP,
     x0: np.ndarray | None = None,
     huber_s: np.ndarray | None = None,
+    close: bool = False,
 ) -> np.ndarray | None:
     """min F(z) = ||m x - t||² + ½ zᵀ penalty z over z = (x, ``n_free`` unbounded variables),
     lo <= x <= hi, by L-BFGS-B on Jacobi-scaled variables, from ``x0`` (else the lower bounds);
@@ -360,8 +364,9 @@ def first_order_box_lsq(
 
     Every :data:`GAP_CHECK_EVERY` iterations the result so far is certified
     (:meth:`BoxLeastSquares.certified`); where L-BFGS-B stops short of ``rel_gap``, a few Newton
-    steps follow. Returns z, or None when no certificate is reached (the caller then solves
-    exactly).
+    steps follow. With ``close`` (``x0`` near the optimum), up to :data:`WARM_NEWTON_STEPS`
+    Newton steps are tried first. Returns z, or None when no certificate is reached (the caller
+    then solves exactly).
     """
     from scipy.optimize import minimize
 
@@ -386,6 +391,10 @@ def first_order_box_lsq(
         return value, grad / scale
 
     start = np.concatenate([lo if x0 is None else np.clip(x0[: len(lo)], lo, hi), np.zeros(n_free)])
+    if close and x0 is not None:
+        z = problem.newton_polished(start, rel_gap, WARM_NEWTON_STEPS)
+        if z is not None:
+            return z
     res = minimize(
         scaled,
         start * scale,
@@ -476,16 +485,18 @@ class BoxLeastSquares:
         value, fw, _ = self.gap(z)
         return z if fw <= rel_gap * value else None
 
-    def newton_polished(self, z: np.ndarray, rel_gap: float) -> np.ndarray | None:
-        """Up to :data:`POLISH_STEPS` Newton steps (by conjugate gradients) over the variables
-        not held at a bound, until z is certified; None if a step, halved up to
+    def newton_polished(
+        self, z: np.ndarray, rel_gap: float, steps: int | None = None
+    ) -> np.ndarray | None:
+        """Up to ``steps`` (:data:`POLISH_STEPS`) Newton steps (by conjugate gradients) over the
+        variables not held at a bound, until z is certified; None if a step, halved up to
         :data:`POLISH_HALVINGS` times, does not lower F."""
         import scipy.sparse.linalg as spla
 
         k = self.k
         z = self.projected(z)
         value, fw, grad = self.gap(z)
-        for _ in range(POLISH_STEPS):
+        for _ in range(POLISH_STEPS if steps is None else steps):
             if fw <= rel_gap * value:
                 return z
             held = np.zeros(self.n, bool)
