@@ -245,8 +245,8 @@ def bench_rsm_choice(net) -> list[dict]:
             methods = cal.summary["methods"]
             held, mfm = methods["rsm"]["held_out"], methods["mfm"]["held_out"]
             chosen = {
-                name: [str(v) for v in methods["rsm"][name]["in_sample_per_period"]]
-                for name in ("huber_s", "smoothing")
+                field: [str(v) for v in methods["rsm"][field]["in_sample_per_period"]]
+                for field in ("huber_s", "smoothing")
             }
             row = {
                 "scenario": name,
@@ -259,8 +259,8 @@ def bench_rsm_choice(net) -> list[dict]:
                 "held_out_p95_min": round(held["p95_s"] / 60, 3),
                 "mfm_held_out_p50_s": mfm["p50_s"],
             }
-            for name, values in chosen.items():
-                row[f"{name}_in_sample"] = {v: values.count(v) for v in sorted(set(values))}
+            for field, values in chosen.items():
+                row[f"{field}_in_sample"] = {v: values.count(v) for v in sorted(set(values))}
             print("rsm_choice", row, flush=True)
             out.append(row)
     return out
