@@ -55,7 +55,9 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sumo_scaling.calibration.config import CalibrationConfig  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+from sumo_scaling.calibration.config import CalibrationConfig, json_number  # noqa: E402
 from sumo_scaling.calibration.fitting import fit_period  # noqa: E402
 from sumo_scaling.calibration.pipeline import calibrate  # noqa: E402
 from sumo_scaling.calibration.problem import EdgeTerms, FitProblem, upper_bounds  # noqa: E402
@@ -173,12 +175,14 @@ def bench_dense_period(net, tmp: Path, n_drawn: int = 70_000, jitter_m: float = 
     ssm = None
     for method in ("mfm", "ssm", "asm", "rsm"):
         clock = time.perf_counter()
-        fit = fit_period(method, problem, ssm=ssm)
+        with threadpool_limits(1, user_api="blas"):  # as the calibration's fit jobs run
+            fit = fit_period(method, problem, ssm=ssm)
         out["fit_s"][method] = round(time.perf_counter() - clock, 2)
         ssm = fit if method == "ssm" else ssm
         print(f"  dense period {method}: {out['fit_s'][method]} s", flush=True)
     out["fit_s_total"] = round(sum(out["fit_s"].values()), 2)
     out["rsm_strength"] = float(fit.strength)
+    out["rsm_huber_s"] = json_number(fit.huber_s)
     print("dense_period", out, flush=True)
     return out
 

@@ -40,7 +40,7 @@ class RsmOptions:
     are held out in turn (1: one validation split, the cheapest). λ is walked from weak to
     strong and the walk stops at a rising score ``stop_errors`` standard errors (relative
     ``1/sqrt(n)`` each) above the best: such a λ is clearly worse and, past the minimum of the
-    score curve, so is every stronger one (``inf`` walks the whole grid).
+    score curve, so is every stronger one (``inf`` walks the whole grid); μ is walked alike.
     """
 
     strengths: tuple[float, ...] = (0.0, 10.0, 100.0, 1000.0)
@@ -138,7 +138,7 @@ class RsmProblem:
         ones filled."""
         return self.filled(self.solve(strength, tol, huber_s), strength, huber_s)
 
-    def filled(self, x: np.ndarray, strength: float, huber_s: float, smoothing: float = 0.0):
+    def filled(self, x: np.ndarray, strength: float, huber_s: float, smoothing: float = 0.0) -> Fit:
         """The Fit of the used edges' factors ``x`` found at λ, δ and μ, unobserved edges
         filled."""
         fit = observed_fit(self.edges.n_edges, self.used, x, strength, huber_s, smoothing)
