@@ -289,3 +289,44 @@ def test_joint_fit_reaches_the_exact_objective(big_grid, monkeypatch):
         value, best = objective(fast, 100.0, huber_s, 10.0), objective(exact, 100.0, huber_s, 10.0)
         assert abs(value - best) <= 1e-6 * best, (huber_s, value, best)
     assert sum(z is not None for z in calls) >= 1  # certified
+
+
+def test_a_failed_joint_fit_leaves_the_periods_alone(big_grid, monkeypatch):
+    from sumo_scaling.calibration import rsm_window
+    from sumo_scaling.calibration.solvers import FitError
+
+    window = _window(big_grid, 60, (31, 32, 33))
+    alone = window.fits(10.0)
+
+    def fail(*args, **kw):
+        raise FitError("Clarabel (rsm): MaxIterations")
+
+    monkeypatch.setattr(rsm_window.HuberQp, "solve", fail)
+    fits = window.fits(10.0, smoothing=100.0)
+    assert [f.smoothing for f in fits] == [0.0] * 3
+    for fit, own in zip(fits, alone):
+        np.testing.assert_array_equal(fit.factor, own.factor)
+
+
+def test_a_failed_window_is_fitted_period_by_period(big_grid, tmp_path, monkeypatch):
+    from sumo_scaling.calibration import fitting
+    from sumo_scaling.calibration.solvers import FitError
+
+    real = fitting.choose_rsm
+
+    def fail_windows(problems, *args, **kw):
+        if len(problems) > 1:
+            raise FitError("Clarabel (rsm): NumericalError")
+        return real(problems, *args, **kw)
+
+    monkeypatch.setattr(fitting, "choose_rsm", fail_windows)
+    net = load_network(big_grid)
+    trips, _ = make_trips(big_grid, _smooth_factors(net), 200, seed=4, noise_sd=0.1, spread_s=2400)
+    path = tmp_path / "trips.csv"
+    trips.to_csv(path, index=False)
+    cfg = CalibrationConfig(methods=("mfm", "rsm"), folds=0, jobs=1, cell_m=400.0, period_min=10)
+    cal = calibrate(net, path, cfg)
+    rsm = cal.summary["methods"]["rsm"]
+    assert cal.summary["n_periods"] == 4 and "failed_fits" not in rsm
+    assert all(v is not None for v in rsm["strength"]["in_sample_per_period"])
+    assert not np.array_equal(cal.factors["rsm"], cal.factors["mfm"])

@@ -24,6 +24,8 @@ from .rsm_choice import choose_rsm
 from .rsm_window import WindowRsm
 from .solvers import FitError
 
+#: What a solver's failure on a period raises.
+FAILURES = (FitError, ValueError, ArithmeticError)
 #: Relative cost per method (the fit benchmark), to start the longest jobs first.
 _COST = {"mfm": 0.01, "asm": 0.3, "ssm": 1.0, "rsm": 2.5}
 
@@ -140,12 +142,29 @@ class FitRunner:
                     fits = fit_rsm_window(problems, self.rsm, self.seed, ssm, job.pairs)
                 else:
                     fits = [fit_period(method, problem, solver) for problem in problems]
-            except (FitError, ValueError, ArithmeticError) as exc:
-                out += [FitResult(method, p, job.fold, None, f"{exc}") for p in job.periods]
+            except FAILURES as exc:
+                if method == "rsm" and len(problems) > 1:
+                    out += self._rsm_alone(job, problems, ssm)
+                else:
+                    out += [FitResult(method, p, job.fold, None, f"{exc}") for p in job.periods]
                 continue
             if method == "ssm":
                 ssm = list(fits)
             out += [FitResult(method, p, job.fold, fit) for p, fit in zip(job.periods, fits)]
+        return out
+
+    def _rsm_alone(
+        self, job: FitJob, problems: list[FitProblem], ssm: list[Fit | None]
+    ) -> list[FitResult]:
+        """RSM of each of a failed window's periods as a window of its own, so that only the
+        periods that fail alone fall back."""
+        out = []
+        for p, problem, ssm_fit in zip(job.periods, problems, ssm):
+            try:
+                fit = fit_rsm_window([problem], self.rsm, self.seed, [ssm_fit])[0]
+                out.append(FitResult("rsm", p, job.fold, fit))
+            except FAILURES as exc:
+                out.append(FitResult("rsm", p, job.fold, None, f"{exc}"))
         return out
 
 

@@ -12,6 +12,7 @@ import scipy.sparse as sp
 from .methods import Fit
 from .rsm import RsmProblem
 from .rsm_huber import HuberQp
+from .solvers import FitError
 
 
 def smoothing_penalty(
@@ -48,7 +49,7 @@ class WindowRsm:
     over z = (every period's factors, then every period's cell paces and η) by
     :class:`~.rsm_huber.HuberQp`, from the periods' own fits at the same λ and δ, by the certified
     first-order path whatever the number of trips (on sparse windows too, 2-3x faster than
-    Clarabel on the coupled QP), else by Clarabel.
+    Clarabel on the coupled QP), else by Clarabel; where Clarabel fails too, the periods alone.
     """
 
     def __init__(self, parts: Sequence[RsmProblem], pairs: Sequence[tuple[int, int]] = ()):
@@ -66,19 +67,29 @@ class WindowRsm:
         smoothing: float = 0.0,
         tol: float | None = None,
     ) -> list[np.ndarray]:
-        """Each period's factors of its used edges."""
+        """Each period's factors of its used edges (alone where the joint fit failed)."""
+        return self._solve(strength, huber_s, smoothing, tol)[0]
+
+    def _solve(
+        self, strength: float, huber_s: float, smoothing: float, tol: float | None
+    ) -> tuple[list[np.ndarray], float]:
+        """:meth:`solve`, and the μ applied: 0 for periods alone, also where the joint fit
+        failed."""
         key = (float(strength), float(huber_s), tol)
         if key not in self._alone:
             self._alone[key] = [part.solve(strength, tol, huber_s) for part in self.parts]
         alone = self._alone[key]
         if not self.smoothing_applies(strength, smoothing):
-            return alone
+            return alone, 0.0
         m, t, lo, hi, prior, coupling, n_free = self._stacked or self._stack()
         penalty = 2.0 * strength * prior + smoothing * coupling
         qp = HuberQp(m, t, lo, hi, penalty, n_free)
-        z = qp.solve(huber_s, tol, np.concatenate(alone), first_order=True)
+        try:
+            z = qp.solve(huber_s, tol, np.concatenate(alone), first_order=True)
+        except FitError:
+            return alone, 0.0
         ends = np.cumsum([len(part.used) for part in self.parts])
-        return np.split(z, ends[:-1])
+        return np.split(z, ends[:-1]), float(smoothing)
 
     def fits(
         self,
@@ -88,8 +99,7 @@ class WindowRsm:
         tol: float | None = None,
     ) -> list[Fit]:
         """Each period's factors of all edges, unobserved ones filled; μ as applied (0 alone)."""
-        xs = self.solve(strength, huber_s, smoothing, tol)
-        applied = smoothing if self.smoothing_applies(strength, smoothing) else 0.0
+        xs, applied = self._solve(strength, huber_s, smoothing, tol)
         return [part.filled(x, strength, huber_s, applied) for part, x in zip(self.parts, xs)]
 
     def _stack(self) -> tuple:
