@@ -19,9 +19,9 @@ from .solvers import (
     bounds_qp,
     clarabel_bounded_lsq,
     first_order_box_lsq,
-    normal_equations,
     residual_qp,
     screened_box_qp,
+    squares_terms,
     use_normal_equations,
 )
 
@@ -174,17 +174,10 @@ class RsmProblem:
         """½ zᵀ p z + qᵀz of the exact solvers, upper triangles: the prior's Hessian, then the
         trips' squares, in (x, r) as ||r||² or in x by the normal equations with their q."""
         penalty = self._penalty()
-        h_eta = self._n_cells + 1
-        n, k = self.m.shape
-        if self.normal:
-            p_x, q_x = normal_equations(self.m, self.t)
-            data = sp.block_diag([p_x, sp.csc_matrix((h_eta, h_eta))], format="csc")
-            q = np.concatenate([q_x, np.zeros(h_eta)])
-        else:
+        data, q = squares_terms(self.m, self.t, self._n_cells + 1, self.normal)
+        if not self.normal:
+            n = self.m.shape[0]
             penalty = sp.block_diag([penalty, sp.csc_matrix((n, n))], format="csc")
-            z = k + h_eta
-            data = sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc")
-            q = None
         self._quadratic = penalty, data, q
         return self._quadratic
 

@@ -14,9 +14,9 @@ from .solvers import (
     ClarabelQp,
     bounds_qp,
     first_order_box_lsq,
-    normal_equations,
     residual_qp,
     screened_box_qp,
+    squares_terms,
     use_normal_equations,
 )
 
@@ -96,15 +96,15 @@ class HuberQp:
         """z by Clarabel with squares: on the normal equations (screened with many edges), else
         with the residuals r = m x − t as variables."""
         n, k, n_free = len(self.t), self.k, self.n_free
+        normal = use_normal_equations(self.m)
+        data, q = squares_terms(self.m, self.t, n_free, normal)
         penalty = sp.triu(self.penalty, format="csc")
-        if use_normal_equations(self.m):
-            p_x, q_x = normal_equations(self.m, self.t)
-            p = penalty + sp.block_diag([p_x, sp.csc_matrix((n_free, n_free))], format="csc")
-            q = np.concatenate([q_x, np.zeros(n_free)])
+        if normal:
+            p = penalty + data
             if k >= SCREEN_FROM:
                 return screened_box_qp(p, q, self.lo, self.hi, "rsm", n_free, tol, x0)
             return bounds_qp(self.lo, self.hi, "rsm", n_free, tol).solve(p, q)
-        p = sp.block_diag([penalty, 2.0 * sp.identity(n)], format="csc")
+        p = sp.block_diag([penalty, sp.csc_matrix((n, n))], format="csc") + data
         return residual_qp(self.m, self.t, self.lo, self.hi, "rsm", n_free, tol).solve(p)
 
     def _clarabel(self, huber_s: float, tol: float | None) -> np.ndarray:

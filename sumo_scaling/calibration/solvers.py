@@ -203,6 +203,21 @@ def normal_equations(m: sp.csr_matrix, t: np.ndarray) -> tuple[sp.csc_matrix, np
     return sp.triu(2.0 * (m.T @ m), format="csc"), -2.0 * (m.T @ t)
 
 
+def squares_terms(
+    m: sp.csr_matrix, t: np.ndarray, n_free: int, normal: bool
+) -> tuple[sp.csc_matrix, np.ndarray | None]:
+    """||m x - t||² as ½ zᵀ data z + qᵀz for the exact solvers, upper triangle: with ``normal``,
+    on the normal equations over z = (x, ``n_free`` other variables); else as ||r||² over
+    z = (x, the others, r = m x - t), with q None (zero)."""
+    n, k = m.shape
+    if normal:
+        p_x, q_x = normal_equations(m, t)
+        data = sp.block_diag([p_x, sp.csc_matrix((n_free, n_free))], format="csc")
+        return data, np.concatenate([q_x, np.zeros(n_free)])
+    z = k + n_free
+    return sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc"), None
+
+
 def clarabel_bounded_lsq(
     m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float | None = None
 ):
