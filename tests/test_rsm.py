@@ -261,7 +261,6 @@ def test_joint_fit_reaches_the_exact_objective(big_grid, monkeypatch):
     """The window's joint fit by the certified first-order path and by Clarabel reach one
     objective within 1e-6, with squares and with Huber's loss."""
     from sumo_scaling.calibration import rsm_huber
-    from sumo_scaling.calibration.solvers import huber_loss
 
     window = _window(big_grid, 300, (41, 42, 43))
     m, t, lo, hi, prior, coupling, n_free = window._stack()
@@ -273,12 +272,7 @@ def test_joint_fit_reaches_the_exact_objective(big_grid, monkeypatch):
     )
 
     def objective(x, strength, huber_s, smoothing):
-        from scipy.linalg import solve
-
-        penalty = (2.0 * strength * prior + smoothing * coupling).tocsr()
-        k = len(x)
-        z = np.concatenate([x, solve(penalty[k:, k:].toarray(), -(penalty[k:, :k] @ x))])
-        return float(huber_loss(m @ x - t, huber_s).sum()) + 0.5 * float(z @ (penalty @ z))
+        return _objective(m, t, 2.0 * strength * prior + smoothing * coupling, x, huber_s)
 
     for huber_s in (np.inf, 120.0):
         monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: True)
@@ -289,6 +283,34 @@ def test_joint_fit_reaches_the_exact_objective(big_grid, monkeypatch):
         value, best = objective(fast, 100.0, huber_s, 10.0), objective(exact, 100.0, huber_s, 10.0)
         assert abs(value - best) <= 1e-6 * best, (huber_s, value, best)
     assert sum(z is not None for z in calls) >= 1  # certified
+
+
+def test_huber_fits_from_the_squares_fit_reach_the_exact_objective(big_grid):
+    """A period fitted alone with Huber's loss after its squares fit (the inner validation's δ
+    step) starts from that fit on the first-order path, and reaches Clarabel's objective."""
+    window = _window(big_grid, 60, (51, 52))
+    tol, strength, huber_s = 1e-6, 100.0, 60.0
+    window.solve(strength, np.inf, 0.0, tol)
+    started = window.solve(strength, huber_s, 0.0, tol)
+    for part, x in zip(window.parts, started):
+        assert len(part.t) < 0.5 * len(part.used)  # Clarabel's case without a start
+        exact = part.solve(strength, tol, huber_s)
+        assert not np.allclose(x, exact, atol=1e-12, rtol=0)  # another solver's path
+        penalty = 2.0 * strength * part.prior()[0]
+        value, best = (_objective(part.m, part.t, penalty, v, huber_s) for v in (x, exact))
+        assert abs(value - best) <= 10 * tol * best, (value, best)
+
+
+def _objective(m, t, penalty, x, huber_s):
+    """RSM's objective at the factors ``x``, the other variables (cell paces, η) at their best:
+    Huber's loss (δ = ``huber_s``) of the trips plus ½ zᵀ ``penalty`` z."""
+    from scipy.linalg import solve
+
+    from sumo_scaling.calibration.solvers import huber_loss
+
+    penalty, k = penalty.tocsr(), len(x)
+    z = np.concatenate([x, solve(penalty[k:, k:].toarray(), -(penalty[k:, :k] @ x))])
+    return float(huber_loss(m @ x - t, huber_s).sum()) + 0.5 * float(z @ (penalty @ z))
 
 
 def test_a_failed_joint_fit_leaves_the_periods_alone(big_grid, monkeypatch):

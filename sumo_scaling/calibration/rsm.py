@@ -125,13 +125,23 @@ class RsmProblem:
             )
         return self._qps[tol].solve(p, q)[:k]
 
-    def solve_huber(self, strength: float, huber_s: float, tol: float | None = None):
+    def solve_huber(
+        self,
+        strength: float,
+        huber_s: float,
+        tol: float | None = None,
+        start: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Factors of the used edges at λ = ``strength`` with Huber's loss at δ = ``huber_s``
-        (:class:`~.rsm_huber.HuberQp`, one per λ)."""
+        (:class:`~.rsm_huber.HuberQp`, one per λ); from ``start``, factors close to them (such
+        as the squares fit at the same λ), by the certified first-order path whatever the
+        number of trips."""
         if strength not in self._huber:
             penalty, n_free = self._prior_terms(strength)
             self._huber[strength] = HuberQp(self.m, self.t, self.lo, self.hi, penalty, n_free)
-        return self._huber[strength].solve(huber_s, tol)
+        if start is None:
+            return self._huber[strength].solve(huber_s, tol)
+        return self._huber[strength].solve(huber_s, tol, start, first_order=True)
 
     def fit(self, strength: float, tol: float | None = None, huber_s: float = np.inf) -> Fit:
         """All edges' factors at λ = ``strength`` and δ = ``huber_s`` (∞: squares), unobserved

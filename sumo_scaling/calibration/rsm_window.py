@@ -47,9 +47,10 @@ class WindowRsm:
 
     μ = 0, λ = 0 or no pairs: each period alone, as :meth:`RsmProblem.solve`. Otherwise jointly
     over z = (every period's factors, then every period's cell paces and η) by
-    :class:`~.rsm_huber.HuberQp`, from the periods' own fits at the same λ and δ, by the certified
-    first-order path whatever the number of trips (on sparse windows too, 2-3x faster than
-    Clarabel on the coupled QP), else by Clarabel; where Clarabel fails too, the periods alone.
+    :class:`~.rsm_huber.HuberQp`, from the periods' own fits at the same λ (and δ where already
+    solved, else with squares), by the certified first-order path whatever the number of trips
+    (on sparse windows too, 2-3x faster than Clarabel on the coupled QP), else by Clarabel; where
+    Clarabel fails too, the periods alone.
     """
 
     def __init__(self, parts: Sequence[RsmProblem], pairs: Sequence[tuple[int, int]] = ()):
@@ -75,21 +76,39 @@ class WindowRsm:
     ) -> tuple[list[np.ndarray], float]:
         """:meth:`solve`, and the μ applied: 0 for periods alone, also where the joint fit
         failed."""
-        key = (float(strength), float(huber_s), tol)
-        if key not in self._alone:
-            self._alone[key] = [part.solve(strength, tol, huber_s) for part in self.parts]
-        alone = self._alone[key]
         if not self.smoothing_applies(strength, smoothing):
-            return alone, 0.0
+            return self._periods_alone(strength, huber_s, tol), 0.0
+        start = self._alone.get((float(strength), float(huber_s), tol))
+        if start is None:  # with squares: about half the cost of Huber's loss by Clarabel
+            start = self._periods_alone(strength, np.inf, tol)
         m, t, lo, hi, prior, coupling, n_free = self._stacked or self._stack()
         penalty = 2.0 * strength * prior + smoothing * coupling
         qp = HuberQp(m, t, lo, hi, penalty, n_free)
         try:
-            z = qp.solve(huber_s, tol, np.concatenate(alone), first_order=True)
+            z = qp.solve(huber_s, tol, np.concatenate(start), first_order=True)
         except FitError:
-            return alone, 0.0
+            return self._periods_alone(strength, huber_s, tol), 0.0
         ends = np.cumsum([len(part.used) for part in self.parts])
         return np.split(z, ends[:-1]), float(smoothing)
+
+    def _periods_alone(
+        self, strength: float, huber_s: float, tol: float | None
+    ) -> list[np.ndarray]:
+        """Each period's factors fitted alone, solved once per λ, δ and tolerance; with Huber's
+        loss, from the squares fit at the same λ and tolerance where it is solved (as in the
+        inner validation, whose δ follow the λ walk with squares): by the certified first-order
+        path, a third faster than Clarabel on the sparse periods of a day."""
+        key = (float(strength), float(huber_s), tol)
+        if key not in self._alone:
+            squares = self._alone.get((float(strength), np.inf, tol))
+            if np.isinf(huber_s) or strength <= 0 or squares is None:
+                self._alone[key] = [part.solve(strength, tol, huber_s) for part in self.parts]
+            else:
+                self._alone[key] = [
+                    part.solve_huber(strength, huber_s, tol, start)
+                    for part, start in zip(self.parts, squares)
+                ]
+        return self._alone[key]
 
     def fits(
         self,
