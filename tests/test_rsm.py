@@ -286,17 +286,21 @@ def test_joint_fit_reaches_the_exact_objective(big_grid, monkeypatch):
 
 
 def test_huber_fits_from_the_squares_fit_reach_the_exact_objective(big_grid):
-    """A period fitted alone with Huber's loss after its squares fit (the inner validation's δ
-    step) starts from that fit on the first-order path, and reaches Clarabel's objective."""
+    """A sparse period fitted alone with Huber's loss after its squares fit (the inner
+    validation's δ step) starts from that fit on the first-order path instead of Clarabel, and
+    reaches Clarabel's objective."""
+    from sumo_scaling.calibration.rsm_huber import HuberQp
+
     window = _window(big_grid, 60, (51, 52))
     tol, strength, huber_s = 1e-6, 100.0, 60.0
     window.solve(strength, np.inf, 0.0, tol)
     started = window.solve(strength, huber_s, 0.0, tol)
     for part, x in zip(window.parts, started):
-        assert len(part.t) < 0.5 * len(part.used)  # Clarabel's case without a start
-        exact = part.solve(strength, tol, huber_s)
-        assert not np.allclose(x, exact, atol=1e-12, rtol=0)  # another solver's path
+        assert not part.normal  # fewer observations than half the edges: Clarabel's case
         penalty = 2.0 * strength * part.prior()[0]
+        qp = HuberQp(part.m, part.t, part.lo, part.hi, penalty, part.prior()[1])
+        exact = qp.solve(huber_s, tol, first_order=False)  # Clarabel
+        assert not np.allclose(x, exact, atol=1e-12, rtol=0)  # another solver's path
         value, best = (_objective(part.m, part.t, penalty, v, huber_s) for v in (x, exact))
         assert abs(value - best) <= 10 * tol * best, (value, best)
 

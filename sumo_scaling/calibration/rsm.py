@@ -133,13 +133,15 @@ class RsmProblem:
         start: np.ndarray | None = None,
     ) -> np.ndarray:
         """Factors of the used edges at λ = ``strength`` with Huber's loss at δ = ``huber_s``
-        (:class:`~.rsm_huber.HuberQp`, one per λ); from ``start``, factors close to them (such
-        as the squares fit at the same λ), by the certified first-order path whatever the
-        number of trips."""
+        (:class:`~.rsm_huber.HuberQp`, one per λ). With fewer observations than half the
+        edges, where Clarabel solves, and factors close to them (``start``, such as the squares
+        fit at the same λ), by the certified first-order path from ``start`` instead, Newton
+        steps first. (On a dense period, Newton steps from the squares fit took 3-6x as long as
+        L-BFGS-B from the bounds, and L-BFGS-B from it does not always certify.)"""
         if strength not in self._huber:
             penalty, n_free = self._prior_terms(strength)
             self._huber[strength] = HuberQp(self.m, self.t, self.lo, self.hi, penalty, n_free)
-        if start is None:
+        if start is None or self.normal:
             return self._huber[strength].solve(huber_s, tol)
         return self._huber[strength].solve(huber_s, tol, start, first_order=True)
 
