@@ -133,11 +133,11 @@ class RsmProblem:
         start: np.ndarray | None = None,
     ) -> np.ndarray:
         """Factors of the used edges at λ = ``strength`` with Huber's loss at δ = ``huber_s``
-        (:class:`~.rsm_huber.HuberQp`, one per λ). With fewer observations than half the
-        edges, where Clarabel solves, and factors close to them (``start``, such as the squares
-        fit at the same λ), by the certified first-order path from ``start`` instead, Newton
-        steps first. (On a dense period, Newton steps from the squares fit took 3-6x as long as
-        L-BFGS-B from the bounds, and L-BFGS-B from it does not always certify.)"""
+        (:class:`~.rsm_huber.HuberQp`, one per λ). ``start``: factors close to them, such as
+        the squares fit at the same λ; with fewer observations than half the edges, where
+        Clarabel would solve, the certified first-order path starts there, Newton steps first.
+        Dense periods keep their first-order path from the bounds: on a dense period, Newton
+        steps from the squares fit took 3-6x as long."""
         if strength not in self._huber:
             penalty, n_free = self._prior_terms(strength)
             self._huber[strength] = HuberQp(self.m, self.t, self.lo, self.hi, penalty, n_free)

@@ -96,8 +96,8 @@ class WindowRsm:
     ) -> list[np.ndarray]:
         """Each period's factors fitted alone, solved once per λ, δ and tolerance; with Huber's
         loss, from the squares fit at the same λ and tolerance where it is solved (as in the
-        inner validation, whose δ follow the λ walk with squares): by the certified first-order
-        path, 1.6-3x faster than Clarabel on sparse periods."""
+        inner validation, whose δ follow the λ walk with squares; see
+        :meth:`RsmProblem.solve_huber`: 1.6-3x faster than Clarabel on sparse periods)."""
         key = (float(strength), float(huber_s), tol)
         if key not in self._alone:
             squares = self._alone.get((float(strength), np.inf, tol))
