@@ -137,7 +137,7 @@ class RsmProblem:
         the squares fit at the same λ; with fewer observations than half the edges, where
         Clarabel would solve, the certified first-order path starts there, Newton steps first.
         Dense periods keep their first-order path from the bounds: on a dense period, Newton
-        steps from the squares fit took 3-6x as long."""
+        steps from the squares fit took 16-20 s per fit against 3-6 s (2.8-5.1x)."""
         if strength not in self._huber:
             penalty, n_free = self._prior_terms(strength)
             self._huber[strength] = HuberQp(self.m, self.t, self.lo, self.hi, penalty, n_free)
