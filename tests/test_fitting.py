@@ -186,12 +186,13 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
     monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)
     monkeypatch.setattr(solvers, "SCREEN_GUESS_ITERATIONS", guess_iterations)
     problem = rsm.RsmProblem(a, t, edges, kappa=0.1)
-    penalty, data, q_rsm = problem._build()
+    penalty, h_eta = problem._penalty(), problem._n_cells + 1
+    data, q_rsm = solvers.squares_terms(problem.m, problem.t, h_eta, normal=True)
     p_ssm, q_ssm = solvers.normal_equations(problem.m, problem.t)
     lo, hi = problem.lo, problem.hi
     for p, q, n_free in (
         (p_ssm, q_ssm, 0),
-        ((2.0 * 100.0 * penalty + data).tocsc(), q_rsm, problem._n_cells + 1),
+        ((2.0 * 100.0 * penalty + data).tocsc(), q_rsm, h_eta),
     ):
         full = p + sp.triu(p, k=1).T
         exact = solvers.bounds_qp(lo, hi, "test", n_free).solve(p, q)
@@ -203,8 +204,10 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
     # RsmProblem's exact solves screen on the normal equations from SCREEN_FROM edges on
     calls = []
     real = solvers.screened_box_qp
-    monkeypatch.setattr(rsm, "screened_box_qp", lambda *a, **k: calls.append(1) or real(*a, **k))
-    monkeypatch.setattr(rsm, "SCREEN_FROM", 0)
+    monkeypatch.setattr(
+        solvers, "screened_box_qp", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    monkeypatch.setattr(solvers, "SCREEN_FROM", 0)
     rsm.RsmProblem(a, t, edges, kappa=0.1)._solve_exactly(100.0, None)
     assert calls
 

@@ -14,14 +14,9 @@ from .problem import EdgeTerms
 from .rsm_huber import HuberQp, pace_prior
 from .solvers import (
     FIRST_ORDER_GAP,
-    SCREEN_FROM,
-    ClarabelQp,
-    bounds_qp,
+    SquaresBoxQp,
     clarabel_bounded_lsq,
     first_order_box_lsq,
-    residual_qp,
-    screened_box_qp,
-    squares_terms,
     use_normal_equations,
 )
 
@@ -74,11 +69,10 @@ class RsmProblem:
         self.lo, self.hi = np.ones(len(self.used)), edges.upper[self.used]
         self.t = np.asarray(t_s, float)
         self.normal = use_normal_equations(self.m)
-        self._quadratic: tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None] | None = None
         self._penalty_upper: sp.csc_matrix | None = None
         self._penalty_whole: sp.csr_matrix | None = None
         self._n_cells = 0
-        self._qps: dict[float | None, ClarabelQp] = {}
+        self._exact: SquaresBoxQp | None = None
         self._huber: dict[float, HuberQp] = {}
         self._last: np.ndarray | None = None  # the latest solve's factors: a screening's start
 
@@ -109,21 +103,13 @@ class RsmProblem:
 
     def _solve_exactly(self, strength: float, tol: float | None) -> np.ndarray:
         """The used edges' factors at λ = ``strength`` by Clarabel."""
-        k = len(self.used)
         if strength <= 0:
             return clarabel_bounded_lsq(self.m, self.t, self.lo, self.hi, tol)
-        penalty, data, q = self._quadratic or self._build()
-        p = (2.0 * strength * penalty + data).tocsc()
-        h_eta = self._n_cells + 1  # the cells' paces h and η
-        if self.normal and len(self.used) >= SCREEN_FROM:
-            return screened_box_qp(p, q, self.lo, self.hi, "rsm", h_eta, tol, self._last)[:k]
-        if tol not in self._qps:
-            self._qps[tol] = (
-                bounds_qp(self.lo, self.hi, "rsm", h_eta, tol)
-                if self.normal
-                else residual_qp(self.m, self.t, self.lo, self.hi, "rsm", h_eta, tol)
-            )
-        return self._qps[tol].solve(p, q)[:k]
+        penalty = self._penalty()
+        if self._exact is None:
+            h_eta = self._n_cells + 1  # the cells' paces h and η
+            self._exact = SquaresBoxQp(self.m, self.t, self.lo, self.hi, "rsm", h_eta)
+        return self._exact.solve(2.0 * strength * penalty, tol, self._last)[: len(self.used)]
 
     def solve_huber(
         self,
@@ -181,17 +167,6 @@ class RsmProblem:
             upper = self._penalty()
             self._penalty_whole = (upper + sp.triu(upper, k=1).T).tocsr()
         return self._penalty_whole
-
-    def _build(self) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray | None]:
-        """½ zᵀ p z + qᵀz of the exact solvers, upper triangles: the prior's Hessian, then the
-        trips' squares, in (x, r) as ||r||² or in x by the normal equations with their q."""
-        penalty = self._penalty()
-        data, q = squares_terms(self.m, self.t, self._n_cells + 1, self.normal)
-        if not self.normal:
-            n = self.m.shape[0]
-            penalty = sp.block_diag([penalty, sp.csc_matrix((n, n))], format="csc")
-        self._quadratic = penalty, data, q
-        return self._quadratic
 
 
 def fit_rsm(

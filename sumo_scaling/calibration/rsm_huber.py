@@ -10,13 +10,9 @@ import scipy.sparse as sp
 from .problem import EdgeTerms
 from .solvers import (
     FIRST_ORDER_GAP,
-    SCREEN_FROM,
     ClarabelQp,
-    bounds_qp,
+    SquaresBoxQp,
     first_order_box_lsq,
-    residual_qp,
-    screened_box_qp,
-    squares_terms,
     use_normal_equations,
 )
 
@@ -93,19 +89,9 @@ class HuberQp:
         return np.clip(z[: self.k], self.lo, self.hi)
 
     def _squares(self, tol: float | None, x0: np.ndarray | None) -> np.ndarray:
-        """z by Clarabel with squares: on the normal equations (screened with many edges), else
-        with the residuals r = m x − t as variables."""
-        n, k, n_free = len(self.t), self.k, self.n_free
-        normal = use_normal_equations(self.m)
-        data, q = squares_terms(self.m, self.t, n_free, normal)
-        penalty = sp.triu(self.penalty, format="csc")
-        if normal:
-            p = penalty + data
-            if k >= SCREEN_FROM:
-                return screened_box_qp(p, q, self.lo, self.hi, "rsm", n_free, tol, x0)
-            return bounds_qp(self.lo, self.hi, "rsm", n_free, tol).solve(p, q)
-        p = sp.block_diag([penalty, sp.csc_matrix((n, n))], format="csc") + data
-        return residual_qp(self.m, self.t, self.lo, self.hi, "rsm", n_free, tol).solve(p)
+        """z by Clarabel with squares (:class:`~.solvers.SquaresBoxQp`)."""
+        exact = SquaresBoxQp(self.m, self.t, self.lo, self.hi, "rsm", self.n_free)
+        return exact.solve(sp.triu(self.penalty, format="csc"), tol, x0)[: self.k + self.n_free]
 
     def _clarabel(self, huber_s: float, tol: float | None) -> np.ndarray:
         """z by Clarabel, with residuals u + v⁺ − v⁻ = m x − t costing u² + 2δ(v⁺ + v⁻)."""

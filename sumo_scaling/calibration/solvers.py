@@ -212,26 +212,60 @@ def squares_terms(
     n, k = m.shape
     if normal:
         p_x, q_x = normal_equations(m, t)
+        if not n_free:
+            return p_x, q_x
         data = sp.block_diag([p_x, sp.csc_matrix((n_free, n_free))], format="csc")
         return data, np.concatenate([q_x, np.zeros(n_free)])
     z = k + n_free
     return sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc"), None
 
 
+class SquaresBoxQp:
+    """min ||m x - t||² + ½ zᵀ(prior)z over z = (x, ``n_free`` unbounded variables),
+    lo <= x <= hi, by Clarabel: on the normal equations when observations outnumber half the
+    edges (screened from :data:`SCREEN_FROM` edges on), else with the residuals r = m x - t as
+    variables. Solves of one tolerance share one Clarabel setup."""
+
+    def __init__(self, m: sp.csr_matrix, t: np.ndarray, lo, hi, what: str, n_free: int = 0):
+        self.m, self.t, self.lo, self.hi, self.what, self.n_free = m, t, lo, hi, what, n_free
+        self.normal = use_normal_equations(m)
+        self._terms: tuple[sp.csc_matrix, np.ndarray | None] | None = None
+        self._qps: dict[float | None, ClarabelQp] = {}
+
+    def solve(
+        self,
+        prior_upper: sp.csc_matrix | None = None,
+        tol: float | None = None,
+        x0: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """z at the prior's Hessian ``prior_upper`` over (x, the others), upper triangle (None:
+        no prior), and the residuals r after z without the normal equations; ``tol`` as in
+        :class:`ClarabelQp`; ``x0``: a screening's start."""
+        if self._terms is None:
+            self._terms = squares_terms(self.m, self.t, self.n_free, self.normal)
+        data, q = self._terms
+        p = data
+        if prior_upper is not None:
+            if not self.normal:
+                n = len(self.t)
+                prior_upper = sp.block_diag([prior_upper, sp.csc_matrix((n, n))], format="csc")
+            p = (prior_upper + data).tocsc()
+        if self.normal and len(self.lo) >= SCREEN_FROM:
+            return screened_box_qp(p, q, self.lo, self.hi, self.what, self.n_free, tol, x0)
+        if tol not in self._qps:
+            self._qps[tol] = (
+                bounds_qp(self.lo, self.hi, self.what, self.n_free, tol)
+                if self.normal
+                else residual_qp(self.m, self.t, self.lo, self.hi, self.what, self.n_free, tol)
+            )
+        return self._qps[tol].solve(p, q)
+
+
 def clarabel_bounded_lsq(
     m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float | None = None
 ):
-    """min ||m x - t||² over lo <= x <= hi by Clarabel: on the normal equations when
-    observations outnumber edges (screened from :data:`SCREEN_FROM` edges on), else as a QP in
-    (x, r) with r = m x - t."""
-    n, k = m.shape
-    if use_normal_equations(m):
-        p, q = normal_equations(m, t)
-        if k >= SCREEN_FROM:
-            return screened_box_qp(p, q, lo, hi, "ssm", tol=tol)
-        return bounds_qp(lo, hi, "ssm", tol=tol).solve(p, q)
-    p = sp.block_diag([sp.csc_matrix((k, k)), 2.0 * sp.identity(n)], format="csc")
-    return residual_qp(m, t, lo, hi, "ssm", tol=tol).solve(p)[:k]
+    """min ||m x - t||² over lo <= x <= hi by Clarabel (:class:`SquaresBoxQp`)."""
+    return SquaresBoxQp(m, t, lo, hi, "ssm").solve(tol=tol)[: m.shape[1]]
 
 
 class ClarabelQp:
