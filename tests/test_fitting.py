@@ -212,6 +212,37 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
     assert calls
 
 
+def test_screened_asm_reaches_the_whole_lps_optimum(midtown_net, root, monkeypatch):
+    """On the real June burst: ASM's LP over a few trips, the others' signs guessed, needs more
+    than one round and reaches the whole LP's objective; out of rounds, the whole LP is solved."""
+    from sumo_scaling.calibration import solvers
+    from sumo_scaling.calibration.methods import used_columns
+
+    a, t, edges = _june_burst_busiest_period(midtown_net, root)
+    used, m = used_columns(a, edges.free_time_s)
+    lo, hi = np.ones(len(used)), edges.upper[used]
+
+    def value(x):
+        assert np.all(x >= lo) and np.all(x <= hi)
+        return float(np.abs(m @ x - t).sum())
+
+    best = value(solvers._absolute_by_dual_lp(m, t, lo, hi))
+    monkeypatch.setattr(solvers, "ABS_SCREEN_ROWS_PER_EDGE", 0.1)
+    rounds = []
+    real = solvers._dual_lp
+    monkeypatch.setattr(solvers, "_dual_lp", lambda *args: rounds.append(1) or real(*args))
+    screened = solvers._absolute_by_screening(m, t, lo, hi)
+    assert screened is not None and len(rounds) >= 2
+    assert value(screened) <= best * (1 + 1e-6)
+    monkeypatch.setattr(solvers, "ABS_SCREEN_ROUNDS", 1)
+    assert solvers._absolute_by_screening(m, t, lo, hi) is None
+    for name in ("HIGHS_IPM_ABOVE", "DUAL_LP_ABOVE", "ABS_SCREEN_ABOVE"):
+        monkeypatch.setattr(solvers, name, 0.0)
+    rounds.clear()
+    assert value(solvers.solve_absolute(m, t, lo, hi, "highs")) <= best * (1 + 1e-6)
+    assert len(rounds) == 2  # the screening's one round, then the whole LP
+
+
 def _june_burst_busiest_period(midtown_net, root):
     """The real June burst's busiest period on midtown: routes and durations averaged by
     origin-destination pair, and the network's edge terms."""

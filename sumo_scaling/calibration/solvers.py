@@ -21,6 +21,19 @@ HIGHS_IPM_ABOVE = 2000
 #: (one row per edge) instead of the primal (one row per observation): 3.2x faster at 7
 #: observations per edge, 1.4x at 1.8, 0.9x at 1.2 (README, benchmarks).
 DUAL_LP_ABOVE = 1.5
+#: With more observations than this per used edge, ASM's LP is screened
+#: (:func:`_absolute_by_screening`): 62 s -> about 35 s on the dense benchmark period (7
+#: observations per edge).
+ABS_SCREEN_ABOVE = 4.0
+#: Trips per used edge whose residuals keep their absolute value in a screened LP.
+ABS_SCREEN_ROWS_PER_EDGE = 1.0
+#: δ (s) and L-BFGS-B iterations of the Huber fit that guesses a screened LP's signs and bounds.
+ABS_GUESS_HUBER_S = 10.0
+ABS_GUESS_ITERATIONS = 300
+#: Rounds of a screened LP before the whole LP is solved, and the whole LP's relative duality
+#: gap that certifies a round.
+ABS_SCREEN_ROUNDS = 8
+ABS_SCREEN_GAP = 1e-9
 #: With more observations than this per used edge, SSM's and RSM's QPs are set up on the normal
 #: equations (variables: the edges only, whatever the number of trips) instead of with one
 #: residual per observation; the same optimum, 2-8x faster from half as many observations as
@@ -99,7 +112,8 @@ def solve_absolute(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarr
     if solver == "highs":
         solver = "highs-ipm" if n > HIGHS_IPM_ABOVE else "highs-ds"
     if solver == "highs-ipm" and n > DUAL_LP_ABOVE * k:
-        return _absolute_by_dual_lp(m, t, lo, hi)
+        x = _absolute_by_screening(m, t, lo, hi) if n > ABS_SCREEN_ABOVE * k else None
+        return _absolute_by_dual_lp(m, t, lo, hi) if x is None else x
     return _absolute_by_primal_lp(m, t, lo, hi, solver)
 
 
@@ -119,18 +133,68 @@ def _absolute_by_primal_lp(m, t, lo, hi, solver: str) -> np.ndarray:
 
 
 def _absolute_by_dual_lp(m, t, lo, hi) -> np.ndarray:
-    """The LP dual, one row per edge: with x = lo + z and b = t - m lo,
-    max bᵀy - (hi - lo)ᵀs s.t. mᵀy - s <= 0, -1 <= y <= 1, s >= 0; z is minus the rows' duals."""
+    """ASM by the LP's dual (:func:`_dual_lp`) with x = lo + z."""
+    return lo + _dual_lp(m, t - m @ lo, hi - lo, np.zeros(m.shape[1]))[0]
+
+
+def _dual_lp(m, b, u, c) -> tuple[np.ndarray, np.ndarray]:
+    """min ||b - m z||₁ + cᵀz over 0 <= z <= u by its dual, one row per edge:
+    max bᵀy - uᵀs s.t. mᵀy - s <= c, -1 <= y <= 1, s >= 0; z is minus the rows' duals.
+    Returns z and y."""
     n, k = m.shape
     res = _highs(
-        np.concatenate([m @ lo - t, hi - lo]),
+        np.concatenate([-b, u]),
         np.concatenate([-np.ones(n), np.zeros(k)]),
         np.concatenate([np.ones(n), np.full(k, np.inf)]),
         "highs-ipm",
         A_ub=sp.hstack([m.T, -sp.identity(k)], format="csc"),
-        b_ub=np.zeros(k),
+        b_ub=c,
     )
-    return lo + np.clip(-res.ineqlin.marginals, 0.0, hi - lo)
+    return np.clip(-res.ineqlin.marginals, 0.0, u), res.x[:n]
+
+
+def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
+    """ASM's LP over a few trips and edges, the others' guesses kept, certified by the whole LP.
+
+    A Huber fit (:data:`ABS_GUESS_HUBER_S`) guesses each trip's residual sign and which edges
+    stay at their lower bound. The LP is solved over the trips whose residuals are smallest
+    (:data:`ABS_SCREEN_ROWS_PER_EDGE` per edge) and the edges not at a bound; each other trip's
+    absolute residual is its residual times its sign, a linear term. Its result is the whole
+    LP's optimum when the whole LP's duality gap, with the other trips' duals at their signs,
+    is within :data:`ABS_SCREEN_GAP`. Otherwise the trips whose residuals changed sign and the
+    edges whose reduced costs pull them inside join the LP, for up to :data:`ABS_SCREEN_ROUNDS`
+    rounds; None when none certifies.
+    """
+    n, k = m.shape
+    mt = m.T.tocsr()
+    huber_s = np.full(n, ABS_GUESS_HUBER_S)
+    huber = BoxLeastSquares(m, t, lo, hi, None, 0, huber_s)
+    guess = first_order_guess(huber, lo, ABS_GUESS_ITERATIONS)
+    r = t - m @ guess
+    sign = np.sign(r)
+    at_lo = (guess <= lo) & (mt @ np.clip(r, -ABS_GUESS_HUBER_S, ABS_GUESS_HUBER_S) < 0)
+    kept = np.zeros(n, bool)
+    kept[np.argsort(np.abs(r), kind="stable")[: int(ABS_SCREEN_ROWS_PER_EDGE * k)]] = True
+    b, u = t - m @ lo, hi - lo
+    for _ in range(ABS_SCREEN_ROUNDS):
+        rows, cols = np.flatnonzero(kept), np.flatnonzero(~at_lo)
+        linear = -(m[np.flatnonzero(~kept)][:, cols].T @ sign[~kept])
+        z, y_kept = _dual_lp(m[rows][:, cols], b[rows], u[cols], linear)
+        x = lo.copy()
+        x[cols] += z
+        y = sign.copy()
+        y[rows] = y_kept
+        r, reduced = t - m @ x, mt @ y
+        primal = float(np.abs(r).sum())
+        gap = primal - float(b @ y - u @ np.maximum(reduced, 0.0))
+        if gap <= ABS_SCREEN_GAP * max(primal, 1.0):
+            return x
+        flipped, freed = ~kept & (sign * r <= 0) & (r != 0), at_lo & (reduced > 0)
+        if not (flipped.any() or freed.any()):
+            return None
+        kept |= flipped
+        at_lo &= ~freed
+    return None
 
 
 def _highs(c, lower, upper, method: str, **constraints):
@@ -435,17 +499,13 @@ def first_order_box_lsq(
                 found.append(z)
                 raise StopIteration
 
-    def scaled(w: np.ndarray) -> tuple[float, np.ndarray]:
-        value, grad = problem.value_grad(w / scale)
-        return value, grad / scale
-
     start = np.concatenate([lo if x0 is None else np.clip(x0[: len(lo)], lo, hi), np.zeros(n_free)])
     if close and x0 is not None:
         z = problem.newton_polished(start, rel_gap, WARM_NEWTON_STEPS)
         if z is not None:
             return z
     res = minimize(
-        scaled,
+        problem.scaled_value_grad,
         start * scale,
         jac=True,
         method="L-BFGS-B",
@@ -454,6 +514,22 @@ def first_order_box_lsq(
         options={"maxiter": FIRST_ORDER_ITERATIONS, "ftol": 0.0, "gtol": 0.0, "maxcor": 10},
     )
     return found[0] if found else problem.newton_polished(res.x / scale, rel_gap)
+
+
+def first_order_guess(problem: BoxLeastSquares, start: np.ndarray, iterations: int) -> np.ndarray:
+    """x after ``iterations`` L-BFGS-B iterations on ``problem`` from ``start``."""
+    from scipy.optimize import minimize
+
+    scale = problem.scale
+    res = minimize(
+        problem.scaled_value_grad,
+        start * scale,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=problem.bounds * scale[:, None],
+        options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0},
+    )
+    return np.clip(res.x[: problem.k] / scale[: problem.k], problem.lo, problem.hi)
 
 
 class BoxLeastSquares:
@@ -501,6 +577,11 @@ class BoxLeastSquares:
             value += 0.5 * float(z @ pz)
             grad += pz
         return value, grad
+
+    def scaled_value_grad(self, w: np.ndarray) -> tuple[float, np.ndarray]:
+        """:meth:`value_grad` in the variables w = z ``scale``."""
+        value, grad = self.value_grad(w / self.scale)
+        return value, grad / self.scale
 
     def hessian_times(self, v: np.ndarray) -> np.ndarray:
         out = np.zeros_like(v)
