@@ -22,8 +22,7 @@ HIGHS_IPM_ABOVE = 2000
 #: observations per edge, 1.4x at 1.8, 0.9x at 1.2 (README, benchmarks).
 DUAL_LP_ABOVE = 1.5
 #: With more observations than this per used edge, ASM's LP is screened
-#: (:func:`_absolute_by_screening`): 62 s -> about 35 s on the dense benchmark period (7
-#: observations per edge).
+#: (:func:`_absolute_by_screening`): 1.7x faster at 7 observations per edge, 4.4x at 12.5 (README).
 ABS_SCREEN_ABOVE = 4.0
 #: Trips per used edge whose residuals keep their absolute value in a screened LP.
 ABS_SCREEN_ROWS_PER_EDGE = 1.0
