@@ -168,7 +168,7 @@ def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
     mt = m.T.tocsr()
     huber_s = np.full(n, ABS_GUESS_HUBER_S)
     huber = BoxLeastSquares(m, t, lo, hi, None, 0, huber_s)
-    guess = first_order_guess(huber, lo, ABS_GUESS_ITERATIONS)
+    guess = np.clip(huber.lbfgsb(lo, ABS_GUESS_ITERATIONS), lo, hi)
     r = t - m @ guess
     sign = np.sign(r)
     at_lo = (guess <= lo) & (mt @ np.clip(r, -ABS_GUESS_HUBER_S, ABS_GUESS_HUBER_S) < 0)
@@ -480,8 +480,6 @@ def first_order_box_lsq(
     Newton steps are tried first. Returns z, or None when no certificate is reached (the caller
     then solves exactly).
     """
-    from scipy.optimize import minimize
-
     try:
         problem = BoxLeastSquares(m, t, lo, hi, penalty, n_free, huber_s)
     except (np.linalg.LinAlgError, ValueError):  # unbounded variables not strictly convex
@@ -503,32 +501,8 @@ def first_order_box_lsq(
         z = problem.newton_polished(start, rel_gap, WARM_NEWTON_STEPS)
         if z is not None:
             return z
-    res = minimize(
-        problem.scaled_value_grad,
-        start * scale,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=problem.bounds * scale[:, None],
-        callback=check,
-        options={"maxiter": FIRST_ORDER_ITERATIONS, "ftol": 0.0, "gtol": 0.0, "maxcor": 10},
-    )
-    return found[0] if found else problem.newton_polished(res.x / scale, rel_gap)
-
-
-def first_order_guess(problem: BoxLeastSquares, start: np.ndarray, iterations: int) -> np.ndarray:
-    """x after ``iterations`` L-BFGS-B iterations on ``problem`` from ``start``."""
-    from scipy.optimize import minimize
-
-    scale = problem.scale
-    res = minimize(
-        problem.scaled_value_grad,
-        start * scale,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=problem.bounds * scale[:, None],
-        options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0},
-    )
-    return np.clip(res.x[: problem.k] / scale[: problem.k], problem.lo, problem.hi)
+    z = problem.lbfgsb(start, FIRST_ORDER_ITERATIONS, check)
+    return found[0] if found else problem.newton_polished(z, rel_gap)
 
 
 class BoxLeastSquares:
@@ -581,6 +555,22 @@ class BoxLeastSquares:
         """:meth:`value_grad` in the variables w = z ``scale``."""
         value, grad = self.value_grad(w / self.scale)
         return value, grad / self.scale
+
+    def lbfgsb(self, start: np.ndarray, iterations: int, callback=None) -> np.ndarray:
+        """z after up to ``iterations`` L-BFGS-B iterations from z = ``start``, on the scaled
+        variables (which ``callback`` gets)."""
+        from scipy.optimize import minimize
+
+        res = minimize(
+            self.scaled_value_grad,
+            start * self.scale,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=self.bounds * self.scale[:, None],
+            callback=callback,
+            options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0, "maxcor": 10},
+        )
+        return res.x / self.scale
 
     def hessian_times(self, v: np.ndarray) -> np.ndarray:
         out = np.zeros_like(v)
