@@ -214,7 +214,8 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
 
 def test_screened_asm_reaches_the_whole_lps_optimum(midtown_net, root, monkeypatch):
     """On the real June burst: ASM's LP over a few trips, the others' signs guessed, needs more
-    than one round and reaches the whole LP's objective; out of rounds, the whole LP is solved."""
+    than one round and reaches the whole LP's objective; out of rounds, or when HiGHS fails on a
+    round, the whole LP is solved."""
     from sumo_scaling.calibration import solvers
     from sumo_scaling.calibration.methods import used_columns
 
@@ -241,6 +242,17 @@ def test_screened_asm_reaches_the_whole_lps_optimum(midtown_net, root, monkeypat
     rounds.clear()
     assert value(solvers.solve_absolute(m, t, lo, hi, "highs")) <= best * (1 + 1e-6)
     assert len(rounds) == 2  # the screening's one round, then the whole LP
+
+    def fails_first(*args):
+        rounds.append(1)
+        if len(rounds) == 1:
+            raise solvers.FitError("HiGHS failed")
+        return real(*args)
+
+    monkeypatch.setattr(solvers, "_dual_lp", fails_first)
+    rounds.clear()
+    assert value(solvers.solve_absolute(m, t, lo, hi, "highs")) <= best * (1 + 1e-6)
+    assert len(rounds) == 2  # a failed round leaves the whole LP to solve
 
 
 def _june_burst_busiest_period(midtown_net, root):

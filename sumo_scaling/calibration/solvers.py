@@ -162,7 +162,7 @@ def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
     LP's optimum when the whole LP's duality gap, with the other trips' duals at their signs,
     is within :data:`ABS_SCREEN_GAP`. Otherwise the trips whose residuals changed sign and the
     edges whose reduced costs pull them inside join the LP, for up to :data:`ABS_SCREEN_ROUNDS`
-    rounds; None when none certifies.
+    rounds; None when none certifies or HiGHS fails on one.
     """
     n, k = m.shape
     mt = m.T.tocsr()
@@ -178,7 +178,10 @@ def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
     for _ in range(ABS_SCREEN_ROUNDS):
         rows, cols = np.flatnonzero(kept), np.flatnonzero(~at_lo)
         linear = -(m[np.flatnonzero(~kept)][:, cols].T @ sign[~kept])
-        z, y_kept = _dual_lp(m[rows][:, cols], b[rows], u[cols], linear)
+        try:
+            z, y_kept = _dual_lp(m[rows][:, cols], b[rows], u[cols], linear)
+        except FitError:
+            return None
         x = lo.copy()
         x[cols] += z
         y = sign.copy()
