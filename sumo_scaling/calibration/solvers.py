@@ -165,13 +165,12 @@ def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
     rounds; None when none certifies or HiGHS fails on one.
     """
     n, k = m.shape
-    mt = m.T.tocsr()
-    huber_s = np.full(n, ABS_GUESS_HUBER_S)
-    huber = BoxLeastSquares(m, t, lo, hi, None, 0, huber_s)
+    huber = BoxLeastSquares(m, t, lo, hi, None, 0, np.full(n, ABS_GUESS_HUBER_S))
     guess = np.clip(huber.lbfgsb(lo, ABS_GUESS_ITERATIONS), lo, hi)
+    at_lo = (guess <= lo) & (huber.value_grad(guess)[1] > 0)
+    mt = huber.mt
     r = t - m @ guess
     sign = np.sign(r)
-    at_lo = (guess <= lo) & (mt @ np.clip(r, -ABS_GUESS_HUBER_S, ABS_GUESS_HUBER_S) < 0)
     kept = np.zeros(n, bool)
     kept[np.argsort(np.abs(r), kind="stable")[: int(ABS_SCREEN_ROWS_PER_EDGE * k)]] = True
     b, u = t - m @ lo, hi - lo
