@@ -175,7 +175,8 @@ def test_normal_equations_reach_the_residual_forms_optimum(midtown_net, root, mo
 @pytest.mark.parametrize("guess_iterations", [3, 300])
 def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch, guess_iterations):
     """On the real June burst: SSM's and RSM's QPs on the normal equations solved by screening,
-    from a poor and from a good guess of the active bounds, reach the whole QP's objective."""
+    from a poor and from a good guess of the active bounds and from the bounds alone, reach the
+    whole QP's objective."""
     from sumo_scaling.calibration import rsm, solvers
 
     net = load_network(midtown_net)
@@ -185,31 +186,31 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
     a, t = average_by_key(cal.route_matrix, cal.trips.duration_s.to_numpy(), cal.trips.origin_edge)
     monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)
     monkeypatch.setattr(solvers, "SCREEN_GUESS_ITERATIONS", guess_iterations)
-    problem = rsm.RsmProblem(a, t, edges, kappa=0.1)
-    penalty, h_eta = problem._penalty(), problem._n_cells + 1
-    data, q_rsm = solvers.squares_terms(problem.m, problem.t, h_eta, normal=True)
-    p_ssm, q_ssm = solvers.normal_equations(problem.m, problem.t)
-    lo, hi = problem.lo, problem.hi
-    for p, q, n_free in (
-        (p_ssm, q_ssm, 0),
-        ((2.0 * 100.0 * penalty + data).tocsc(), q_rsm, h_eta),
-    ):
-        full = p + sp.triu(p, k=1).T
-        exact = solvers.bounds_qp(lo, hi, "test", n_free).solve(p, q)
-        screened = solvers.screened_box_qp(p, q, lo, hi, "test", n_free)
-        assert np.all(screened[: len(lo)] >= lo) and np.all(screened[: len(lo)] <= hi)
-        # the QP's objective plus ||t||², the constant it leaves out
-        value = [0.5 * z @ (full @ z) + q @ z + t @ t for z in (exact, screened)]
-        assert value[1] <= value[0] + 1e-6 * value[0]
-    # RsmProblem's exact solves screen on the normal equations from SCREEN_FROM edges on
+    monkeypatch.setattr(solvers, "SCREEN_FROM", 0)
     calls = []
     real = solvers.screened_box_qp
     monkeypatch.setattr(
         solvers, "screened_box_qp", lambda *a, **k: calls.append(1) or real(*a, **k)
     )
-    monkeypatch.setattr(solvers, "SCREEN_FROM", 0)
+    problem = rsm.RsmProblem(a, t, edges, kappa=0.1)
+    prior = 2.0 * 100.0 * problem._penalty()
+    m, lo, hi, h_eta = problem.m, problem.lo, problem.hi, problem._n_cells + 1
+    for prior_upper, n_free in ((None, 0), (prior, h_eta)):
+        data, q = solvers.squares_terms(m, problem.t, n_free, normal=True)
+        p = data if prior_upper is None else (prior_upper + data).tocsc()
+        full = p + sp.triu(p, k=1).T
+        exact = solvers.bounds_qp(lo, hi, "test", n_free).solve(p, q)
+        screened = solvers.SquaresBoxQp(m, problem.t, lo, hi, "test", n_free).solve(prior_upper)
+        from_bounds = real(p, q, lo, hi, "test", n_free)
+        for z in (screened, from_bounds):
+            assert np.all(z[: len(lo)] >= lo) and np.all(z[: len(lo)] <= hi)
+            # the QP's objective plus ||t||², the constant it leaves out
+            value = [0.5 * y @ (full @ y) + q @ y + t @ t for y in (exact, z)]
+            assert value[1] <= value[0] + 1e-6 * value[0]
+    assert len(calls) == 2
+    # RsmProblem's exact solves screen on the normal equations from SCREEN_FROM edges on
     rsm.RsmProblem(a, t, edges, kappa=0.1)._solve_exactly(100.0, None)
-    assert calls
+    assert len(calls) == 3
 
 
 def test_screened_asm_reaches_the_whole_lps_optimum(midtown_net, root, monkeypatch):

@@ -19,8 +19,8 @@ DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm"
 HIGHS_IPM_ABOVE = 2000
 #: With more observations than this per used edge, ASM's interior point solves the LP's dual
 #: (one row per edge) instead of the primal (one row per observation): 3.2x faster at 7
-#: observations per edge, 1.4x at 1.8, 0.9x at 1.2 (README, benchmarks).
-DUAL_LP_ABOVE = 1.5
+#: observations per edge, 1.1-1.35x at 1.06-1.33, 0.9x at 0.83 (README, benchmarks).
+DUAL_LP_ABOVE = 1.0
 #: With more observations than this per used edge, ASM's LP is screened
 #: (:func:`_absolute_by_screening`): 1.7x faster at 7 observations per edge, 4.4x at 12.5 (README).
 ABS_SCREEN_ABOVE = 4.0
@@ -316,7 +316,8 @@ class SquaresBoxQp:
                 prior_upper = sp.block_diag([prior_upper, sp.csc_matrix((n, n))], format="csc")
             p = (prior_upper + data).tocsc()
         if self.normal and len(self.lo) >= SCREEN_FROM:
-            return screened_box_qp(p, q, self.lo, self.hi, self.what, self.n_free, tol, x0)
+            guess = self._guess(prior_upper, x0)
+            return screened_box_qp(p, q, self.lo, self.hi, self.what, self.n_free, tol, guess)
         if tol not in self._qps:
             self._qps[tol] = (
                 bounds_qp(self.lo, self.hi, self.what, self.n_free, tol)
@@ -324,6 +325,22 @@ class SquaresBoxQp:
                 else residual_qp(self.m, self.t, self.lo, self.hi, self.what, self.n_free, tol)
             )
         return self._qps[tol].solve(p, q)
+
+    def _guess(self, prior_upper: sp.csc_matrix | None, x0: np.ndarray | None) -> np.ndarray:
+        """z after :data:`SCREEN_GUESS_ITERATIONS` L-BFGS-B iterations on Jacobi-scaled
+        variables (:meth:`BoxLeastSquares.lbfgsb`) from ``x0``, else the lower bounds; the start
+        itself when the prior leaves the other variables not strictly convex."""
+        k = len(self.lo)
+        start = self.lo if x0 is None else np.clip(x0[:k], self.lo, self.hi)
+        start = np.concatenate([start, np.zeros(self.n_free)])
+        prior = None
+        if prior_upper is not None:
+            prior = (prior_upper + sp.triu(prior_upper, k=1).T).tocsr()
+        try:
+            problem = BoxLeastSquares(self.m, self.t, self.lo, self.hi, prior, self.n_free)
+        except (np.linalg.LinAlgError, ValueError):
+            return start
+        return problem.lbfgsb(start, SCREEN_GUESS_ITERATIONS)
 
 
 def clarabel_bounded_lsq(
@@ -393,38 +410,25 @@ def screened_box_qp(
     what: str,
     n_free: int = 0,
     tol: float | None = None,
-    x0: np.ndarray | None = None,
+    guess: np.ndarray | None = None,
 ) -> np.ndarray:
     """min ½ zᵀpz + qᵀz over z = (x, ``n_free`` unbounded variables), lo <= x <= hi, with ``p``
     given by its upper triangle, by screening.
 
-    A few L-BFGS-B iterations (from ``x0``, else the lower bounds) guess which bounds hold at the
-    optimum; Clarabel solves the QP over the other variables with those fixed; a fixed variable
-    whose gradient pulls it inside the box (the optimality conditions fail) is freed, and the
-    reduced QP solved again, until none does: the result is the whole QP's optimum, at a
-    fraction of the cost when most variables end at a bound. After :data:`SCREEN_ROUNDS` rounds
-    the QP is solved whole.
+    A point near the optimum (``guess``, else the lower bounds) says which bounds hold there;
+    Clarabel solves the QP over the other variables with those fixed; a fixed variable whose
+    gradient pulls it inside the box (the optimality conditions fail) is freed, and the reduced
+    QP solved again, until none does: the result is the whole QP's optimum, at a fraction of
+    the cost when most variables end at a bound. After :data:`SCREEN_ROUNDS` rounds the QP is
+    solved whole.
     """
-    from scipy.optimize import minimize
-
     k = len(lo)
     p = (p_upper + sp.triu(p_upper, k=1, format="csc").T).tocsr()
     low = np.concatenate([lo, np.full(n_free, -np.inf)])
     high = np.concatenate([hi, np.full(n_free, np.inf)])
-    start = np.concatenate([lo if x0 is None else np.clip(x0[:k], lo, hi), np.zeros(n_free)])
-
-    def value_grad(z):
-        pz = p @ z
-        return 0.5 * z @ pz + q @ z, pz + q
-
-    guess = minimize(
-        value_grad,
-        start,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=np.column_stack([low, high]),
-        options={"maxiter": SCREEN_GUESS_ITERATIONS, "ftol": 0.0, "gtol": 0.0},
-    ).x
+    if guess is None:
+        guess = np.concatenate([lo, np.zeros(n_free)])
+    guess = np.clip(guess, low, high)
     grad = p @ guess + q
     at_lo = np.zeros(k + n_free, bool)
     at_hi = np.zeros(k + n_free, bool)
