@@ -330,9 +330,7 @@ class SquaresBoxQp:
         """z after :data:`SCREEN_GUESS_ITERATIONS` L-BFGS-B iterations on Jacobi-scaled
         variables (:meth:`BoxLeastSquares.lbfgsb`) from ``x0``, else the lower bounds; the start
         itself when the prior leaves the other variables not strictly convex."""
-        k = len(self.lo)
-        start = self.lo if x0 is None else np.clip(x0[:k], self.lo, self.hi)
-        start = np.concatenate([start, np.zeros(self.n_free)])
+        start = box_start(self.lo, self.hi, self.n_free, x0)
         prior = None
         if prior_upper is not None:
             prior = (prior_upper + sp.triu(prior_upper, k=1).T).tocsr()
@@ -464,6 +462,13 @@ def _reduced_qp(p, p_upper, q, z, free, fixed, lo, hi, what, tol) -> np.ndarray:
     return bounds_qp(lo, hi, what, len(free) - n_box, tol).solve(p_ff.tocsc(), q_f)
 
 
+def box_start(lo: np.ndarray, hi: np.ndarray, n_free: int, x0: np.ndarray | None) -> np.ndarray:
+    """z = (x, ``n_free`` unbounded variables) with x the bounded part of ``x0`` clipped into
+    [lo, hi] (the lower bounds without ``x0``) and the unbounded variables at 0."""
+    x = lo if x0 is None else np.clip(x0[: len(lo)], lo, hi)
+    return np.concatenate([x, np.zeros(n_free)])
+
+
 def first_order_box_lsq(
     m: sp.csr_matrix,
     t: np.ndarray,
@@ -502,7 +507,7 @@ def first_order_box_lsq(
                 found.append(z)
                 raise StopIteration
 
-    start = np.concatenate([lo if x0 is None else np.clip(x0[: len(lo)], lo, hi), np.zeros(n_free)])
+    start = box_start(lo, hi, n_free, x0)
     if close and x0 is not None:
         z = problem.newton_polished(start, rel_gap, WARM_NEWTON_STEPS)
         if z is not None:
