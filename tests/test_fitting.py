@@ -161,8 +161,9 @@ def test_normal_equations_reach_the_residual_forms_optimum(midtown_net, root, mo
     def solve(ratio: float) -> tuple[float, np.ndarray]:
         """SSM's objective, and RSM's exact factors at λ = 100 (a strictly convex problem)."""
         monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", ratio)
+        monkeypatch.setattr(solvers, "SCREENED_NORMAL_ABOVE", ratio)
         problem = RsmProblem(a, t, edges, kappa=0.1)
-        assert problem.normal == (ratio == 0.0)
+        assert solvers.use_normal_equations(problem.m) == (ratio == 0.0)
         x = problem.solve(0.0)
         return float(np.sum((m @ x - t) ** 2)), problem._solve_exactly(100.0, None)
 
@@ -185,6 +186,7 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
     edges = EdgeTerms.of(net, 1.609, 1000.0)
     a, t = average_by_key(cal.route_matrix, cal.trips.duration_s.to_numpy(), cal.trips.origin_edge)
     monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)
+    monkeypatch.setattr(solvers, "SCREENED_NORMAL_ABOVE", 0.0)
     monkeypatch.setattr(solvers, "SCREEN_GUESS_ITERATIONS", guess_iterations)
     monkeypatch.setattr(solvers, "SCREEN_FROM", 0)
     calls = []
@@ -281,6 +283,7 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
         return _rsm_objective(problem.m, problem.t, problem._prior_terms(strength)[0], x)
 
     monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)  # the path of dense periods
+    monkeypatch.setattr(solvers, "FIRST_ORDER_FROM", 0)
     calls = []
     real = solvers.first_order_box_lsq
     monkeypatch.setattr(
@@ -337,9 +340,9 @@ def test_huber_paths_reach_the_same_objective(midtown_net, root, monkeypatch):
     a, t, edges = _june_burst_busiest_period(midtown_net, root)
     problem = RsmProblem(a, t, edges, kappa=0.1)
     for strength, huber_s in ((10.0, 120.0), (100.0, 240.0)):
-        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: True)
+        monkeypatch.setattr(rsm_huber, "use_first_order", lambda m, prior: True)
         fast = problem.solve_huber(strength, huber_s)
-        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: False)
+        monkeypatch.setattr(rsm_huber, "use_first_order", lambda m, prior: False)
         exact = problem.solve_huber(strength, huber_s)
         for x in (fast, exact):
             assert np.all(x >= problem.lo) and np.all(x <= problem.hi)

@@ -275,9 +275,9 @@ def test_joint_fit_reaches_the_exact_objective(big_grid, monkeypatch):
         return _objective(m, t, 2.0 * strength * prior + smoothing * coupling, x, huber_s)
 
     for huber_s in (np.inf, 120.0):
-        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: True)
+        monkeypatch.setattr(rsm_huber, "use_first_order", lambda m, prior: True)
         fast = np.concatenate(window.solve(100.0, huber_s, 10.0))
-        monkeypatch.setattr(rsm_huber, "use_normal_equations", lambda m: False)
+        monkeypatch.setattr(rsm_huber, "use_first_order", lambda m, prior: False)
         exact = np.concatenate(window.solve(100.0, huber_s, 10.0))
         assert np.all(fast >= lo) and np.all(fast <= hi)
         value, best = objective(fast, 100.0, huber_s, 10.0), objective(exact, 100.0, huber_s, 10.0)
@@ -290,13 +290,14 @@ def test_huber_fits_from_the_squares_fit_reach_the_exact_objective(big_grid):
     validation's δ step) starts from that fit on the first-order path instead of Clarabel, and
     reaches Clarabel's objective."""
     from sumo_scaling.calibration.rsm_huber import HuberQp
+    from sumo_scaling.calibration.solvers import use_first_order
 
     window = _window(big_grid, 60, (51, 52))
     tol, strength, huber_s = 1e-6, 100.0, 60.0
     window.solve(strength, np.inf, 0.0, tol)
     started = window.solve(strength, huber_s, 0.0, tol)
     for part, x in zip(window.parts, started):
-        assert not part.normal  # fewer observations than half the edges: Clarabel's case
+        assert not use_first_order(part.m, prior=True)  # a small period: Clarabel's case
         penalty = 2.0 * strength * part.prior()[0]
         qp = HuberQp(part.m, part.t, part.lo, part.hi, penalty, part.prior()[1])
         exact = qp.solve(huber_s, tol, first_order=False)  # Clarabel

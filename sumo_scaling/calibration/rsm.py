@@ -17,7 +17,7 @@ from .solvers import (
     SquaresBoxQp,
     clarabel_bounded_lsq,
     first_order_box_lsq,
-    use_normal_equations,
+    use_first_order,
 )
 
 
@@ -68,7 +68,6 @@ class RsmProblem:
         self.used, self.m = used_columns(a, edges.free_time_s)
         self.lo, self.hi = np.ones(len(self.used)), edges.upper[self.used]
         self.t = np.asarray(t_s, float)
-        self.normal = use_normal_equations(self.m)
         self._penalty_upper: sp.csc_matrix | None = None
         self._penalty_whole: sp.csr_matrix | None = None
         self._n_cells = 0
@@ -82,15 +81,16 @@ class RsmProblem:
         """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`;
         with Huber's loss at a finite δ = ``huber_s``, by :meth:`solve_huber`.
 
-        With at least half as many observations as edges (where Clarabel's factorisations are
-        large and the problem well posed), solved first by the certified first-order path
-        (:func:`first_order_box_lsq`, to ``tol`` or :data:`FIRST_ORDER_GAP`), except SSM's exact
-        fit (λ = 0 without ``tol``); otherwise, or without a certificate, by Clarabel.
+        Where :func:`~.solvers.use_first_order` says (with the prior, from a few hundred
+        observations on; at λ = 0, with at least half as many observations as edges), solved
+        first by the certified first-order path (:func:`first_order_box_lsq`, to ``tol`` or
+        :data:`FIRST_ORDER_GAP`), except SSM's exact fit (λ = 0 without ``tol``); otherwise, or
+        without a certificate, by Clarabel.
         """
         if np.isfinite(huber_s):
             return self.solve_huber(strength, huber_s, tol)
         x = None
-        if self.normal and (strength > 0 or tol is not None):
+        if (strength > 0 or tol is not None) and use_first_order(self.m, strength > 0):
             penalty, n_free = self._prior_terms(strength)
             gap = FIRST_ORDER_GAP if tol is None else tol
             x = first_order_box_lsq(
@@ -120,14 +120,14 @@ class RsmProblem:
     ) -> np.ndarray:
         """Factors of the used edges at λ = ``strength`` with Huber's loss at δ = ``huber_s``
         (:class:`~.rsm_huber.HuberQp`, one per λ). ``start``: factors close to them, such as
-        the squares fit at the same λ; with fewer observations than half the edges, where
-        Clarabel would solve, the certified first-order path starts there, Newton steps first.
-        Dense periods keep their first-order path from the bounds: on a dense period, Newton
-        steps from the squares fit took 16-20 s per fit against 3-6 s (2.8-5.1x)."""
+        the squares fit at the same λ; on small periods, where Clarabel would solve, the
+        certified first-order path starts there, Newton steps first. Larger periods keep their
+        first-order path from the bounds: on a dense period, Newton steps from the squares fit
+        took 16-20 s per fit against 3-6 s (2.8-5.1x)."""
         if strength not in self._huber:
             penalty, n_free = self._prior_terms(strength)
             self._huber[strength] = HuberQp(self.m, self.t, self.lo, self.hi, penalty, n_free)
-        if start is None or self.normal:
+        if start is None or use_first_order(self.m, prior=True):
             return self._huber[strength].solve(huber_s, tol)
         return self._huber[strength].solve(huber_s, tol, start, first_order=True)
 

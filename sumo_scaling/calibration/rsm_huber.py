@@ -13,7 +13,7 @@ from .solvers import (
     ClarabelQp,
     SquaresBoxQp,
     first_order_box_lsq,
-    use_normal_equations,
+    use_first_order,
 )
 
 
@@ -62,13 +62,13 @@ class HuberQp:
         x0: np.ndarray | None = None,
         first_order: bool | None = None,
     ) -> np.ndarray:
-        """The factors x at δ = ``huber_s``: with a prior and (unless ``first_order`` says) at
-        least half as many observations as edges, by the certified first-order path to ``tol``
+        """The factors x at δ = ``huber_s``: with a prior and (unless ``first_order`` says)
+        :func:`~.solvers.use_first_order`, by the certified first-order path to ``tol``
         (else :data:`FIRST_ORDER_GAP`) from ``x0`` (Newton steps first: ``x0`` is taken to be
         close); otherwise, or without a certificate, exactly by Clarabel."""
         z = None
         if first_order is None:
-            first_order = use_normal_equations(self.m)
+            first_order = use_first_order(self.m, prior=True)
         if self.n_free and first_order:
             huber = None if np.isinf(huber_s) else np.full(len(self.t), float(huber_s))
             gap = FIRST_ORDER_GAP if tol is None else tol

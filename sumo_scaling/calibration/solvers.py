@@ -38,6 +38,9 @@ ABS_SCREEN_GAP = 1e-9
 #: residual per observation; the same optimum, 2-8x faster from half as many observations as
 #: edges on (benchmark).
 NORMAL_EQUATIONS_ABOVE = 0.5
+#: The same from this many observations per edge where the normal equations are screened (from
+#: :data:`SCREEN_FROM` edges on): 1.3-2.8x faster at 0.37-0.45, slower at 0.3 (README).
+SCREENED_NORMAL_ABOVE = 0.4
 
 
 #: From this many bounded variables on, a QP on the normal equations is solved by screening
@@ -50,6 +53,10 @@ SCREEN_GUESS_ITERATIONS = 300
 SCREEN_ROUNDS = 8
 
 
+#: From this many observations on, RSM's fits with the prior (λ > 0) go first through the
+#: certified first-order path, whatever the observations per edge: 2-9x faster than Clarabel
+#: from 858 observations on, 2x slower at 352-493 (README).
+FIRST_ORDER_FROM = 700
 #: Relative optimality gap the first-order path certifies before its result is used.
 FIRST_ORDER_GAP = 1e-6
 #: L-BFGS-B iterations of the first-order path before the exact solver takes over.
@@ -75,7 +82,16 @@ def huber_loss(r: np.ndarray, huber_s) -> np.ndarray:
 
 
 def use_normal_equations(m: sp.spmatrix) -> bool:
-    return m.shape[0] > NORMAL_EQUATIONS_ABOVE * m.shape[1]
+    n, k = m.shape
+    return n > (SCREENED_NORMAL_ABOVE if k >= SCREEN_FROM else NORMAL_EQUATIONS_ABOVE) * k
+
+
+def use_first_order(m: sp.spmatrix, prior: bool) -> bool:
+    """Whether a fit goes first through the certified first-order path: with RSM's prior (well
+    conditioned) from :data:`FIRST_ORDER_FROM` observations on; without, with more observations
+    than :data:`NORMAL_EQUATIONS_ABOVE` per edge."""
+    n, k = m.shape
+    return n >= FIRST_ORDER_FROM if prior else n > NORMAL_EQUATIONS_ABOVE * k
 
 
 class FitError(RuntimeError):
