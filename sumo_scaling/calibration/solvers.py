@@ -39,7 +39,8 @@ ABS_SCREEN_GAP = 1e-9
 #: edges on (benchmark).
 NORMAL_EQUATIONS_ABOVE = 0.5
 #: The same from this many observations per edge where the normal equations are screened (from
-#: :data:`SCREEN_FROM` edges on): 2-2.8x faster at 0.40-0.45, mixed at 0.37, slower below (README).
+#: :data:`SCREEN_FROM` edges on): 2-2.8x faster at 0.40-0.45, mixed at 0.29-0.37, slower at
+#: 0.18-0.23 (README).
 SCREENED_NORMAL_ABOVE = 0.4
 
 
