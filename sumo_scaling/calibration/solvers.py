@@ -68,6 +68,9 @@ GAP_CHECK_EVERY = 25
 #: iterations per step, when L-BFGS-B stops short of the gap.
 POLISH_STEPS = 3
 POLISH_CG_ITERATIONS = 200
+#: Largest relative residual of a Newton step's conjugate gradients; a step is solved to the
+#: current relative gap where that is smaller (inexact Newton).
+POLISH_CG_RTOL = 0.1
 #: Halvings of a Newton step that does not lower F before the polish gives up.
 POLISH_HALVINGS = 8
 #: Newton steps tried before L-BFGS-B from a close start (a window's joint fit from its periods'
@@ -661,9 +664,8 @@ class BoxLeastSquares:
             inverse = 1.0 / self.scale[moving] ** 2
             pre = spla.LinearOperator(op.shape, matvec=lambda v, inverse=inverse: v * inverse)
             with np.errstate(divide="ignore", invalid="ignore"):
-                step, _ = spla.cg(
-                    op, -grad[moving], rtol=1e-12, maxiter=POLISH_CG_ITERATIONS, M=pre
-                )
+                rtol = max(min(POLISH_CG_RTOL, fw / value), 1e-12)
+                step, _ = spla.cg(op, -grad[moving], rtol=rtol, maxiter=POLISH_CG_ITERATIONS, M=pre)
             if not np.all(np.isfinite(step)):
                 return None
             for _ in range(POLISH_HALVINGS + 1):  # a Huber loss's kinks may need a shorter step
