@@ -396,7 +396,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, "fold days onto one by time of day")
     p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
     p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
-    p.add_argument("--jobs", type=int, default=_CAL.jobs, help="fit processes (0: one per core)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=_CAL.jobs,
+        help="processes that place trips and fit (0: one per core)",
+    )
     _add_cluster(p)
     p.add_argument(
         "--solver",

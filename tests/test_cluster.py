@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from synthetic import make_trips
 
@@ -71,8 +72,8 @@ def trips_file(grid_net, tmp_path_factory):
     return path
 
 
-def _calibrate(grid_net, trips_file, out, cluster=""):
-    config = CalibrationConfig(methods=("mfm", "ssm", "rsm"), folds=3, jobs=1, cluster=cluster)
+def _calibrate(grid_net, trips_file, out, cluster="", jobs=1):
+    config = CalibrationConfig(methods=("mfm", "ssm", "rsm"), folds=3, jobs=jobs, cluster=cluster)
     write_outputs(calibrate(load_network(grid_net), trips_file, config), out, plots=False)
 
 
@@ -86,6 +87,22 @@ def test_trips_placed_in_chunks_as_read_give_the_bytes_of_one_piece(
     _calibrate(grid_net, trips_file, tmp_path / "chunks")
     for name in OUTPUTS:
         assert (tmp_path / "chunks" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes()
+
+
+def test_trips_placed_in_pieces_by_two_processes_give_the_bytes_of_one_piece(
+    grid_net, trips_file, tmp_path, monkeypatch
+):
+    from sumo_scaling.core import placement
+
+    _calibrate(grid_net, trips_file, tmp_path / "whole")
+    monkeypatch.setattr(placement, "CHUNK_TRIPS", 120)  # chunks in pieces of 15 trips or more
+    monkeypatch.setattr(placement, "PIECE_TRIPS_MIN", 15)
+    ends = pd.DataFrame({"pickup_x": np.arange(40.0) % 8, "pickup_y": -np.arange(40.0)})
+    south, north = placement.pickup_pieces(ends)  # cut across y, the longer extent
+    assert list(south) == list(range(20, 40)) and list(north) == list(range(20))
+    _calibrate(grid_net, trips_file, tmp_path / "pieces", jobs=2)
+    for name in OUTPUTS:
+        assert (tmp_path / "pieces" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes()
 
 
 def test_a_dask_cluster_gives_the_local_runs_bytes(
@@ -104,7 +121,7 @@ def test_a_dask_cluster_gives_the_local_runs_bytes(
         prefixes = client.run_on_scheduler(
             lambda dask_scheduler: list(dask_scheduler.task_prefixes)
         )
-        assert {"run", "place_chunk"} <= set(prefixes), prefixes
+        assert {"run", "place_piece"} <= set(prefixes), prefixes
         assert len(client.scheduler_info()["workers"]) == 2
     finally:
         client.close()

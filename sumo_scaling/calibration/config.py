@@ -25,10 +25,10 @@ class CalibrationConfig:
 
     ``period_min``: ΔT_scale; ``cell_m``: Δs_cell of the fill (and of RSM's prior);
     ``min_speed_kmh``: S_min; ``folds``: held-out folds per period (0: none); ``pool``: days
-    folded onto one (``none``, ``weekdays``, ``all``); ``jobs``: fit processes (0: one per core);
-    ``solvers``: method -> solver, others by :data:`DEFAULT_SOLVER`; ``cluster``: a Dask
-    scheduler's ``tcp://HOST:PORT`` or ``local:N`` to fit on (``""``: local processes, as
-    ``jobs`` says).
+    folded onto one (``none``, ``weekdays``, ``all``); ``jobs``: processes that place trips and
+    fit (0: one per core); ``solvers``: method -> solver, others by :data:`DEFAULT_SOLVER`;
+    ``cluster``: a Dask scheduler's ``tcp://HOST:PORT`` or ``local:N`` to place and fit on
+    (``""``: local processes, as ``jobs`` says).
     """
 
     methods: tuple[str, ...] = METHODS

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
@@ -188,8 +189,9 @@ def _read_and_place(
     with progress_bar(progress, "read, match and route trips", " rows") as bar:
         chunks = iter_trips(trip_files, net, boundary, columns, config.trip_filter, counts, bar=bar)
         batches = rebatched(pooled(chunks), placement.CHUNK_TRIPS)
+        workers = config.jobs or os.cpu_count() or 1
         placed = place_chunks(
-            client, net, batches, counts.dropped, config.placement, config.trip_filter
+            client, net, batches, counts.dropped, config.placement, config.trip_filter, workers
         )
     if placed is None or placed.trips.empty:
         raise InputError(

@@ -4,10 +4,12 @@ the calibration its observations, the fleet simulation its requests."""
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -184,26 +186,128 @@ def place_chunks(
     dropped: Counter,
     options: PlacementOptions = PlacementOptions(),
     trip_filter: TripFilter = TripFilter(),
+    workers: int = 1,
 ) -> Placement | None:
-    """:func:`place_trips` on each chunk of trips as it comes, in this process (``client``
-    None) or as tasks of a ``distributed.Client`` (the network sent to each worker once, a few
-    chunks out at a time), joined in order: the same result as in one piece, with only the
-    placed trips held. None when there are no chunks."""
-    if client is None:
-        parts = [_place_chunk(c, net, options, trip_filter) for c in chunks]
-    else:
+    """:func:`place_trips` on each chunk of trips as it comes, one :func:`pickup_pieces` piece
+    at a time: in this process (``client`` None, ``workers`` 1), in ``workers`` local processes,
+    or as tasks of a ``distributed.Client`` (the network sent to each worker once), a few chunks
+    ahead; the pieces joined in the trips' order. The same result however it runs, with only the
+    placed trips held. None when there are no chunks.
+
+    ``timings_s``: ``match`` and ``route`` share the wall time of placing (reading excluded) in
+    proportion to the time the pieces spent in each."""
+    clock, reading, per_chunk = time.perf_counter(), [0.0], []
+    pieces = _pieces(_timed(chunks, reading), per_chunk)
+    if client is not None:
         from .cluster import map_tasks
 
         shared = {"net": net, "options": options, "trip_filter": trip_filter}
-        window = 2 * max(1, len(client.scheduler_info().get("workers", {})))
-        done = dict(map_tasks(client, _place_chunk, chunks, shared, window=window))
-        parts = [done.pop(i) for i in range(len(done))]  # in the chunks' order
-    for _, counts in parts:
+        window = 2 * PIECES * max(1, len(client.scheduler_info().get("workers", {})))
+        done = dict(map_tasks(client, _place_piece, pieces, shared, window=window))
+        placed = [done.pop(i) for i in range(len(done))]  # in the pieces' order
+    elif workers > 1:
+        placed = list(_place_in_processes(net, pieces, options, trip_filter, workers))
+    else:
+        placed = [_place_piece(piece, net, options, trip_filter) for piece in pieces]
+    for _, counts in placed:
         dropped.update(counts)
-    return Placement.joined([placed for placed, _ in parts]) if parts else None
+    if not placed:
+        return None
+    starts = np.cumsum([0] + per_chunk)
+    chunks_placed = [
+        _in_row_order([piece for piece, _ in placed[a:b]]) for a, b in zip(starts, starts[1:])
+    ]
+    joined = Placement.joined(chunks_placed)
+    spent = {k: joined.timings_s[k] for k in ("match", "route")}
+    wall_s = time.perf_counter() - clock - reading[0]
+    total = sum(spent.values()) or 1.0
+    return replace(joined, timings_s={k: wall_s * v / total for k, v in spent.items()})
 
 
-def _place_chunk(trips, net, options, trip_filter) -> tuple[Placement, Counter]:
+#: Pieces per chunk of trips, cut by :func:`pickup_pieces`: work for 2-4 processes from every
+#: chunk, and about the same Dijkstra searches in all as for the chunk whole.
+PIECES = 4
+
+#: Least trips in a piece: smaller chunks are cut into fewer pieces.
+PIECE_TRIPS_MIN = 1000
+
+
+def pickup_pieces(trips: pd.DataFrame, n: int = PIECES) -> list[np.ndarray]:
+    """Row positions of ``trips`` in ``n`` pieces of about equal size (fewer for small chunks),
+    cut across the longer extent of their pickups, so that the pieces' routes start from
+    mostly different edges."""
+    n = max(1, min(n, len(trips) // PIECE_TRIPS_MIN))
+    x, y = trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy()
+    across = x if len(x) and np.ptp(x) >= np.ptp(y) else y
+    order = np.argsort(across, kind="stable")
+    return [np.sort(rows) for rows in np.array_split(order, n)]
+
+
+def _timed(chunks: Iterable[pd.DataFrame], spent_s: list[float]) -> Iterator[pd.DataFrame]:
+    """``chunks``, the time spent taking each added to ``spent_s[0]``."""
+    chunks = iter(chunks)
+    while True:
+        clock = time.perf_counter()
+        chunk = next(chunks, None)
+        spent_s[0] += time.perf_counter() - clock
+        if chunk is None:
+            return
+        yield chunk
+
+
+def _pieces(chunks: Iterable[pd.DataFrame], per_chunk: list[int]) -> Iterator[pd.DataFrame]:
+    """Every chunk's :func:`pickup_pieces`, each with its rows' place in the chunk (``_row``);
+    the number of pieces of each chunk appended to ``per_chunk``."""
+    for chunk in chunks:
+        pieces = pickup_pieces(chunk)
+        per_chunk.append(len(pieces))
+        for rows in pieces:
+            yield chunk.iloc[rows].reset_index(drop=True).assign(_row=rows)
+
+
+def _in_row_order(parts: list[Placement]) -> Placement:
+    """The placements of one chunk's pieces as one, its trips in the order of their ``_row``
+    (dropped)."""
+    joined = Placement.joined(parts)
+    order = np.argsort(joined.trips.pop("_row").to_numpy(), kind="stable")
+    trips = joined.trips.take(order).reset_index(drop=True)
+    return replace(
+        joined, trips=trips, route_matrix=joined.route_matrix[order], od_key=joined.od_key[order]
+    )
+
+
+_SHARED: dict[str, Any] = {}
+
+
+def _share(net: Network, options: PlacementOptions, trip_filter: TripFilter) -> None:
+    _SHARED.update(net=net, options=options, trip_filter=trip_filter)
+
+
+def _place_shared(trips: pd.DataFrame) -> tuple[Placement, Counter]:
+    return _place_piece(trips, **_SHARED)
+
+
+def _place_in_processes(
+    net: Network,
+    pieces: Iterator[pd.DataFrame],
+    options: PlacementOptions,
+    trip_filter: TripFilter,
+    workers: int,
+) -> Iterator[tuple[Placement, Counter]]:
+    """:func:`_place_piece` of every piece in ``workers`` forked processes (the network
+    inherited), in the pieces' order, at most ``2 * PIECES * workers`` out at a time."""
+    context = mp.get_context("fork")
+    with ProcessPoolExecutor(workers, context, _share, (net, options, trip_filter)) as pool:
+        out: deque = deque()
+        for piece in pieces:
+            out.append(pool.submit(_place_shared, piece))
+            if len(out) >= 2 * PIECES * workers:
+                yield out.popleft().result()
+        while out:
+            yield out.popleft().result()
+
+
+def _place_piece(trips, net, options, trip_filter) -> tuple[Placement, Counter]:
     dropped: Counter = Counter()
     placed = place_trips(net, trips.reset_index(drop=True), dropped, options, trip_filter)
     return placed, dropped
