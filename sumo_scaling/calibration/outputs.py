@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
+import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +62,8 @@ def factor_table_parts(
 def write_outputs(
     cal: Calibration, out_dir: str | Path, plots: bool = True, progress: bool = False
 ) -> dict[str, Path]:
-    """Write weight files, factor and trip tables, plots and summary.json into ``out_dir``;
+    """Write weight files, factor and trip tables, plots and summary.json into ``out_dir``,
+    each method's files and the trip table side by side in the calibration's ``jobs`` processes;
     ``progress``: say first how many periods and edges each weight file holds."""
     clock = time.perf_counter()
     out = Path(out_dir)
@@ -69,30 +74,68 @@ def write_outputs(
         f"write: {len(cal.config.methods)} weight files of {n_periods} periods x {n_edges} edges"
         f" ({n_periods * n_edges:,} edge times each) into {out}",
     )
-    written: dict[str, Path] = {}
-    for method in cal.config.methods:
-        written[f"weights_{method}"] = write_weight_file(
-            out / weight_file_name(method),
-            method,
-            cal.network.edge_id,
-            cal.begin_s,
-            cal.period_s,
-            cal.traveltime_s(method),
-        )
-        written[f"factors_{method}"] = write_table_parts(
-            out / f"factors_{method}.parquet", factor_table_parts(cal, method)
-        )
-    trips = (
-        cal.trips.iloc[i : i + TRIPS_PER_PART] for i in range(0, len(cal.trips), TRIPS_PER_PART)
-    )
-    written["trips"] = write_table_parts(out / "trips.parquet", trips)
+    tasks = [partial(_write_method, cal, method, out, plots) for method in cal.config.methods]
+    tasks.append(partial(_write_trips, cal, out))
     if plots:
-        from .plots import plot_all
+        from .plots import plot_overview
 
-        written.update(plot_all(cal, out))
+        tasks.append(partial(plot_overview, cal, out))
+    written: dict[str, Path] = {}
+    for files in _run_all(tasks, cal.config.jobs or os.cpu_count() or 1):
+        written.update(files)
     cal.summary["timings_s"]["write"] = time.perf_counter() - clock
     cal.summary["timings_s"] = {k: round(v, 3) for k, v in cal.summary["timings_s"].items()}
     written["summary"] = write_text_atomic(
         out / "summary.json", json.dumps(cal.summary, indent=2) + "\n"
     )
     return written
+
+
+def _write_method(cal: Calibration, method: str, out: Path, plots: bool) -> dict[str, Path]:
+    """One method's weight file, factor table and (``plots``) map."""
+    written = {
+        f"weights_{method}": write_weight_file(
+            out / weight_file_name(method),
+            method,
+            cal.network.edge_id,
+            cal.begin_s,
+            cal.period_s,
+            cal.traveltime_s(method),
+        ),
+        f"factors_{method}": write_table_parts(
+            out / f"factors_{method}.parquet", factor_table_parts(cal, method)
+        ),
+    }
+    if plots:
+        from .plots import plot_busiest_map
+
+        written.update(plot_busiest_map(cal, method, out))
+    return written
+
+
+def _write_trips(cal: Calibration, out: Path) -> dict[str, Path]:
+    trips = (
+        cal.trips.iloc[i : i + TRIPS_PER_PART] for i in range(0, len(cal.trips), TRIPS_PER_PART)
+    )
+    return {"trips": write_table_parts(out / "trips.parquet", trips)}
+
+
+_TASKS: list[Callable[[], dict[str, Path]]] = []
+
+
+def _run_task(i: int) -> dict[str, Path]:
+    return _TASKS[i]()
+
+
+def _run_all(tasks: list[Callable[[], dict[str, Path]]], workers: int) -> list[dict[str, Path]]:
+    """Every task's result, in ``workers`` forked processes (the tasks and their calibration
+    inherited, not sent) or, with one, here."""
+    if workers <= 1 or len(tasks) <= 1:
+        return [task() for task in tasks]
+    _TASKS[:] = tasks
+    try:
+        context = mp.get_context("fork")
+        with ProcessPoolExecutor(min(workers, len(tasks)), context) as pool:
+            return list(pool.map(_run_task, range(len(tasks))))
+    finally:
+        _TASKS.clear()

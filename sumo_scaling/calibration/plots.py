@@ -117,15 +117,15 @@ def plot_period_map(cal: Calibration, method: str, period: int, path: Path) -> P
     return save_png(fig, path)
 
 
-def plot_all(cal: Calibration, out: Path) -> dict[str, Path]:
-    """All figures of a calibration; one map per method, of the period with the most trips."""
-    written = {
+def plot_overview(cal: Calibration, out: Path) -> dict[str, Path]:
+    """The figures of the whole calibration: error ranges and route distances."""
+    return {
         "plot_errors": plot_error_ranges(cal, out / "error_ranges.png"),
         "plot_distances": plot_distances(cal, out / "distances.png"),
     }
+
+
+def plot_busiest_map(cal: Calibration, method: str, out: Path) -> dict[str, Path]:
+    """``method``'s map of the period with the most trips."""
     busiest = int(np.bincount(cal.trips.period.to_numpy()).argmax())
-    for method in cal.config.methods:
-        written[f"plot_map_{method}"] = plot_period_map(
-            cal, method, busiest, out / f"map_{method}.png"
-        )
-    return written
+    return {f"plot_map_{method}": plot_period_map(cal, method, busiest, out / f"map_{method}.png")}
