@@ -29,6 +29,34 @@ def test_build_west_oakland_and_cache(root, tmp_path):
     assert np.all(net.arc_via_length_m >= 0)
 
 
+def test_loaded_arrays_are_kept_beside_the_network_while_its_bytes_stay(grid_net, tmp_path):
+    from sumo_scaling.core import network
+
+    net_file = tmp_path / "grid.net.xml"
+    net_file.write_bytes(grid_net.read_bytes())
+    parsed = load_network(net_file)
+    cache = tmp_path / "grid.net.xml.arrays.npz"
+    assert cache.is_file()
+    kept = load_network(net_file)
+    for name in network._ARRAYS:
+        a, b = getattr(parsed, name), getattr(kept, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+    assert isinstance(kept.edge_id[0], str) and kept.path == net_file
+    assert (kept.proj_parameter, kept.net_offset) == (parsed.proj_parameter, parsed.net_offset)
+    # other bytes: read afresh (a speed halved shows), and the cache replaced
+    text = net_file.read_text()
+    edge = text.index('<edge id="' + str(parsed.edge_id[0]))
+    lane_speed = text.index('speed="', edge) + len('speed="')
+    end = text.index('"', lane_speed)
+    speed = float(text[lane_speed:end])
+    net_file.write_text(text[:lane_speed] + str(speed / 2) + text[end:])
+    changed = load_network(net_file)
+    assert changed.speed_mps[0] == pytest.approx(speed / 2)
+    assert load_network(net_file).speed_mps[0] == pytest.approx(speed / 2)
+    cache.write_bytes(b"not a cache")
+    assert load_network(net_file).speed_mps[0] == pytest.approx(speed / 2)
+
+
 def test_lonlat_round_trip(midtown_net):
     net = load_network(midtown_net)
     x, y = net.lonlat_to_xy([-73.985, -73.99], [40.748, 40.75])

@@ -12,6 +12,7 @@ import hashlib
 import shutil
 import subprocess
 import xml.etree.ElementTree as ET
+import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -21,6 +22,7 @@ import pyproj
 import scipy.sparse as sp
 
 from .errors import InputError, require_file
+from .files import write_atomic
 from .progress import status
 
 VCLASS = "passenger"
@@ -315,8 +317,20 @@ class Network:
         )
 
 
+#: The version of what :func:`load_network` reads from a network file: caches of another
+#: version are read afresh.
+ARRAYS_VERSION = 1
+_ARRAYS = (
+    "edge_id edge_type length_m speed_mps n_lanes passenger shape_start shape_xy arc_from arc_to"
+    " arc_via_length_m arc_via_time_s"
+).split()
+
+
 def load_network(net_file: str | Path) -> Network:
     """Read a SUMO ``.net.xml`` (or ``.net.xml.gz``) into a :class:`Network`.
+
+    The arrays are kept beside the file (``<net file>.arrays.npz``, where it can be written) and
+    read from there while the file's bytes stay the same.
 
     Raises
     ------
@@ -324,6 +338,59 @@ def load_network(net_file: str | Path) -> Network:
         If the file is missing, not a SUMO network, has no geo-projection or no drivable edge.
     """
     net_file = require_file(net_file, "network file")
+    key = f"{ARRAYS_VERSION}:{hashlib.sha256(net_file.read_bytes()).hexdigest()}"
+    cache = net_file.with_name(net_file.name + ".arrays.npz")
+    net = _cached_network(net_file, cache, key)
+    if net is None:
+        net = _parse_network(net_file)
+        try:
+            write_atomic(cache, lambda tmp: _save_arrays(net, key, tmp))
+        except OSError:
+            pass  # a read-only place: parsed each time
+    return net
+
+
+def _save_arrays(net: Network, key: str, path: Path) -> None:
+    arrays = {name: getattr(net, name) for name in _ARRAYS}
+    for name in ("edge_id", "edge_type"):
+        arrays[name] = np.array(list(arrays[name]), dtype=str)
+    with open(path, "wb") as fh:
+        np.savez(
+            fh,
+            key=np.array(key),
+            proj_parameter=np.array(net.proj_parameter),
+            net_offset=np.array(net.net_offset),
+            conv_boundary=np.array(net.conv_boundary),
+            n_other_edges=np.array(net.n_other_edges),
+            **arrays,
+        )
+
+
+def _cached_network(net_file: Path, cache: Path, key: str) -> Network | None:
+    """The network kept in ``cache`` if it was made from a file of this ``key``."""
+    try:
+        with np.load(cache, allow_pickle=False) as npz:
+            if str(npz["key"]) != key:
+                return None
+            arrays = {name: npz[name] for name in _ARRAYS}
+            rest = {name: npz[name] for name in ("net_offset", "conv_boundary")}
+            proj, n_other = str(npz["proj_parameter"]), int(npz["n_other_edges"])
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None
+    for name in ("edge_id", "edge_type"):
+        arrays[name] = arrays[name].astype(object)
+    return Network(
+        path=net_file,
+        proj_parameter=proj,
+        net_offset=tuple(float(v) for v in rest["net_offset"]),
+        conv_boundary=tuple(float(v) for v in rest["conv_boundary"]),
+        n_other_edges=n_other,
+        **arrays,
+    )
+
+
+def _parse_network(net_file: Path) -> Network:
+    """:func:`load_network` from the file itself."""
     opener = gzip.open if net_file.name.endswith(".gz") else open
     ids, types, lengths, speeds, allowed, shapes, lane_counts = [], [], [], [], [], [], []
     lane_ok: dict[tuple[str, int], bool] = {}
