@@ -332,24 +332,49 @@ def bench_fit(net, day_file) -> list[dict]:
     return rows
 
 
-def _calibrate_cli(trips: list[str], out: Path, *options: str) -> tuple[float, float, dict]:
+def _calibrate_cli(trips: list[str], out: Path, *options: str) -> tuple[float, dict, dict]:
     """``sumo-scaling calibrate`` on Manhattan in a child process: wall seconds, peak memory
-    (GiB, of the largest process waited for) and the summary."""
+    (GiB: ``peak_rss_gib`` of the largest process waited for, ``peak_pss_gib`` of the calibration's
+    process tree, shared pages counted once, sampled every 0.5 s) and the summary."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     net = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
     cmd = [sys.executable, "-m", "sumo_scaling.cli", "calibrate", "--net", str(net), "--trips"]
     cmd += [*trips, "--boundary", str(BOUNDARY), *options, "--out", str(out), "-q"]
     t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak_pss_kib = 0
+    while proc.poll() is None:
+        peak_pss_kib = max(peak_pss_kib, _tree_pss_kib(proc.pid))
+        time.sleep(0.5)
+    stdout, stderr = proc.communicate()
     wall = time.perf_counter() - t
     if proc.returncode != 0:
-        raise RuntimeError(proc.stderr)
+        raise RuntimeError(stderr)
     peak_kib = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
-    return wall, round(peak_kib / 2**20, 2), json.loads((out / "summary.json").read_text())
+    memory = {
+        "peak_rss_gib": round(peak_kib / 2**20, 2),
+        "peak_pss_gib": round(peak_pss_kib / 2**20, 2),
+    }
+    return wall, memory, json.loads((out / "summary.json").read_text())
+
+
+def _tree_pss_kib(pid: int) -> int:
+    """Proportional set size (KiB) of a process and its descendants, from /proc (0: gone)."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            rollup = Path(f"/proc/{p}/smaps_rollup").read_text().splitlines()
+            total += next(int(line.split()[1]) for line in rollup if line.startswith("Pss:"))
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except (OSError, StopIteration, ValueError):
+            continue
+    return total
 
 
 def bench_day(day_file, folds: int, tmp: Path) -> dict:
-    wall, peak, summary = _calibrate_cli(
+    wall, memory, summary = _calibrate_cli(
         [str(day_file)], tmp / f"day_out_{folds}", "--methods", "mfm,ssm,asm", "--folds", str(folds)
     )
     return {
@@ -357,7 +382,7 @@ def bench_day(day_file, folds: int, tmp: Path) -> dict:
         "rows": summary["n_trips_read"],
         "trips_used": summary["n_trips_used"],
         "wall_s": round(wall, 1),
-        "peak_rss_gib": peak,
+        **memory,
         "timings_s": summary["timings_s"],
         "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
     }
@@ -402,7 +427,7 @@ def bench_workload(
     out = tmp / f"workload_{days}_{pool}_{cluster.replace(':', '')}_{methods}_{folds}"
     options = ["--pool", pool, "--folds", str(folds), "--methods", methods]
     options += ["--cluster", cluster] if cluster else []
-    wall, peak, summary = _calibrate_cli(files, out, *options)
+    wall, memory, summary = _calibrate_cli(files, out, *options)
     row = {
         "days": days,
         "trips_per_day": trips_per_day,
@@ -416,7 +441,7 @@ def bench_workload(
         "busiest_period_trips": summary["trips_per_period"]["max"],
         "busiest_period_own_od_share": _distinct_od_share(out),
         "wall_s": round(wall, 1),
-        "peak_rss_gib": peak,
+        **memory,
         "timings_s": summary["timings_s"],
         "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
     }
@@ -728,7 +753,7 @@ def print_table(result: dict) -> None:
     for d in result.get("day", []):
         print(
             f"| weekday {d['rows']:,} rows ({d['trips_used']:,} used), {d['folds']} folds | "
-            f"{d['wall_s']} s, peak {d['peak_rss_gib']} GiB |"
+            f"{d['wall_s']} s, peak {d['peak_rss_gib']} GiB (tree {d.get('peak_pss_gib')} GiB) |"
         )
     for name in ("paper", "month", "month_cluster", "month_volume"):
         if name in result:
@@ -736,8 +761,8 @@ def print_table(result: dict) -> None:
             print(
                 f"| {name}: {w['days']} x {w['trips_per_day']:,} trips, --pool {w['pool']}, "
                 f"{w['periods']} periods, {w.get('methods', 'mfm,ssm,asm,rsm')}, "
-                f"{w.get('folds', 5)} folds, {w['cluster']} | "
-                f"{w['wall_s']} s, peak {w['peak_rss_gib']} GiB |"
+                f"{w.get('folds', 5)} folds, {w['cluster']} | {w['wall_s']} s, "
+                f"peak {w['peak_rss_gib']} GiB (tree {w.get('peak_pss_gib')} GiB) |"
             )
     for c in result.get("controller", []):
         print(
