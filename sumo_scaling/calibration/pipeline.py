@@ -25,7 +25,7 @@ from ..core.clock import DAY_S, seconds_of_day
 from ..core.cluster import connect
 from ..core.errors import InputError
 from ..core.network import Network, load_network
-from ..core.placement import Placement, place_chunks, rebatched
+from ..core.placement import Placement, place_chunks, rebatched, timed_chunks
 from ..core.progress import progress_bar
 from ..core.trips import ReadCounts, iter_trips
 from .config import CalibrationConfig, json_number
@@ -172,12 +172,7 @@ def _read_and_place(
 
     def pooled(chunks: Iterator[pd.DataFrame]) -> Iterator[pd.DataFrame]:
         """The chunks' trips of the pooled days, the time spent reading them counted."""
-        while True:
-            clock = time.perf_counter()
-            chunk = next(chunks, None)
-            read_s[0] += time.perf_counter() - clock
-            if chunk is None:
-                return
+        for chunk in timed_chunks(chunks, read_s):
             pickup = chunk.pickup_time.to_numpy()
             if len(pickup):
                 first_day.append(pickup.astype("datetime64[D]").min())

@@ -197,7 +197,7 @@ def place_chunks(
     ``timings_s``: ``match`` and ``route`` share the wall time of placing (reading excluded) in
     proportion to the time the pieces spent in each."""
     clock, reading, per_chunk = time.perf_counter(), [0.0], []
-    pieces = _pieces(_timed(chunks, reading), per_chunk)
+    pieces = _pieces(timed_chunks(chunks, reading), per_chunk)
     if client is not None:
         from .cluster import map_tasks
 
@@ -243,7 +243,7 @@ def pickup_pieces(trips: pd.DataFrame, n: int = PIECES) -> list[np.ndarray]:
     return [np.sort(rows) for rows in np.array_split(order, n)]
 
 
-def _timed(chunks: Iterable[pd.DataFrame], spent_s: list[float]) -> Iterator[pd.DataFrame]:
+def timed_chunks(chunks: Iterable[pd.DataFrame], spent_s: list[float]) -> Iterator[pd.DataFrame]:
     """``chunks``, the time spent taking each added to ``spent_s[0]``."""
     chunks = iter(chunks)
     while True:
