@@ -341,15 +341,16 @@ def _calibrate_cli(trips: list[str], out: Path, *options: str) -> tuple[float, d
     cmd = [sys.executable, "-m", "sumo_scaling.cli", "calibrate", "--net", str(net), "--trips"]
     cmd += [*trips, "--boundary", str(BOUNDARY), *options, "--out", str(out), "-q"]
     t = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    peak_pss_kib = 0
-    while proc.poll() is None:
-        peak_pss_kib = max(peak_pss_kib, _tree_pss_kib(proc.pid))
-        time.sleep(0.5)
-    stdout, stderr = proc.communicate()
-    wall = time.perf_counter() - t
-    if proc.returncode != 0:
-        raise RuntimeError(stderr)
+    with tempfile.TemporaryFile("w+") as stderr:  # a file: a full pipe would stall the child
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+        peak_pss_kib = 0
+        while proc.poll() is None:
+            peak_pss_kib = max(peak_pss_kib, _tree_pss_kib(proc.pid))
+            time.sleep(0.5)
+        wall = time.perf_counter() - t
+        if proc.returncode != 0:
+            stderr.seek(0)
+            raise RuntimeError(stderr.read())
     peak_kib = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
     memory = {
         "peak_rss_gib": round(peak_kib / 2**20, 2),

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from ..core.cluster import forked_map
 from ..core.files import write_table_parts, write_text_atomic
 from ..core.progress import status
 from ..core.weights import weight_file_name, write_weight_file
@@ -81,7 +80,8 @@ def write_outputs(
 
         tasks.append(partial(plot_overview, cal, out))
     written: dict[str, Path] = {}
-    for files in _run_all(tasks, cal.config.jobs or os.cpu_count() or 1):
+    workers = min(cal.config.jobs or os.cpu_count() or 1, len(tasks))
+    for files in forked_map(lambda i: tasks[i](), range(len(tasks)), workers):
         written.update(files)
     cal.summary["timings_s"]["write"] = time.perf_counter() - clock
     cal.summary["timings_s"] = {k: round(v, 3) for k, v in cal.summary["timings_s"].items()}
@@ -118,24 +118,3 @@ def _write_trips(cal: Calibration, out: Path) -> dict[str, Path]:
         cal.trips.iloc[i : i + TRIPS_PER_PART] for i in range(0, len(cal.trips), TRIPS_PER_PART)
     )
     return {"trips": write_table_parts(out / "trips.parquet", trips)}
-
-
-_TASKS: list[Callable[[], dict[str, Path]]] = []
-
-
-def _run_task(i: int) -> dict[str, Path]:
-    return _TASKS[i]()
-
-
-def _run_all(tasks: list[Callable[[], dict[str, Path]]], workers: int) -> list[dict[str, Path]]:
-    """Every task's result, in ``workers`` forked processes (the tasks and their calibration
-    inherited, not sent) or, with one, here."""
-    if workers <= 1 or len(tasks) <= 1:
-        return [task() for task in tasks]
-    _TASKS[:] = tasks
-    try:
-        context = mp.get_context("fork")
-        with ProcessPoolExecutor(min(workers, len(tasks)), context) as pool:
-            return list(pool.map(_run_task, range(len(tasks))))
-    finally:
-        _TASKS.clear()

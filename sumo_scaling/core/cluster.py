@@ -1,14 +1,18 @@
-"""Work on a Dask cluster (dask.distributed): a running scheduler, or local worker processes.
+"""Work on a Dask cluster (dask.distributed): a running scheduler, or local worker processes;
+and the local default without one, forked processes (:func:`forked_map`).
 
 ``address`` is ``tcp://HOST:PORT`` of a scheduler started with ``dask scheduler`` (workers with
 ``dask worker tcp://HOST:PORT``), or ``local:N`` for N worker processes on this machine. Without
-an address the caller keeps its own local default; nothing here is imported then.
+an address the caller keeps its own local default; dask is not imported then.
 """
 
 from __future__ import annotations
 
 import itertools
+import multiprocessing as mp
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
@@ -96,3 +100,34 @@ def map_tasks(
         raise InputError(f"the Dask cluster cancelled a task: {exc}") from None
     except distributed.scheduler.KilledWorker as exc:
         raise InputError(f"Dask workers died running a task: {exc}") from None
+
+
+_FORKED: list[Callable] = []  # the functions of running forked_maps, inherited by their workers
+
+
+def forked_map(
+    fn: Callable, items: Iterable, workers: int, ahead: int | None = None
+) -> Iterator[Any]:
+    """``fn(item)`` for every item, in the items' order: in ``workers`` forked processes, which
+    inherit ``fn`` and all it holds (only the items and the results travel), at most ``ahead``
+    items out at a time (None: all); with one worker, here."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    _FORKED.append(fn)
+    try:
+        context = mp.get_context("fork")
+        with ProcessPoolExecutor(workers, context) as pool:
+            out: deque = deque()
+            for item in items:
+                out.append(pool.submit(_call_forked, len(_FORKED) - 1, item))
+                if ahead is not None and len(out) >= ahead:
+                    yield out.popleft().result()
+            while out:
+                yield out.popleft().result()
+    finally:
+        _FORKED.pop()
+
+
+def _call_forked(at: int, item: Any) -> Any:
+    return _FORKED[at](item)

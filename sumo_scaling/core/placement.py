@@ -4,18 +4,18 @@ the calibration its observations, the fleet simulation its requests."""
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
+from .cluster import forked_map, map_tasks
 from .matching import Candidates, EdgeMatcher
 from .network import Network
 from .progress import status
@@ -199,16 +199,13 @@ def place_chunks(
     clock, reading, per_chunk = time.perf_counter(), [0.0], []
     pieces = _pieces(timed_chunks(chunks, reading), per_chunk)
     if client is not None:
-        from .cluster import map_tasks
-
         shared = {"net": net, "options": options, "trip_filter": trip_filter}
         window = 2 * PIECES * max(1, len(client.scheduler_info().get("workers", {})))
         done = dict(map_tasks(client, _place_piece, pieces, shared, window=window))
         placed = [done.pop(i) for i in range(len(done))]  # in the pieces' order
-    elif workers > 1:
-        placed = list(_place_in_processes(net, pieces, options, trip_filter, workers))
     else:
-        placed = [_place_piece(piece, net, options, trip_filter) for piece in pieces]
+        place = partial(_place_piece, net=net, options=options, trip_filter=trip_filter)
+        placed = list(forked_map(place, pieces, workers, ahead=2 * PIECES * workers))
     for _, counts in placed:
         dropped.update(counts)
     if not placed:
@@ -274,37 +271,6 @@ def _in_row_order(parts: list[Placement]) -> Placement:
     return replace(
         joined, trips=trips, route_matrix=joined.route_matrix[order], od_key=joined.od_key[order]
     )
-
-
-_SHARED: dict[str, Any] = {}
-
-
-def _share(net: Network, options: PlacementOptions, trip_filter: TripFilter) -> None:
-    _SHARED.update(net=net, options=options, trip_filter=trip_filter)
-
-
-def _place_shared(trips: pd.DataFrame) -> tuple[Placement, Counter]:
-    return _place_piece(trips, **_SHARED)
-
-
-def _place_in_processes(
-    net: Network,
-    pieces: Iterator[pd.DataFrame],
-    options: PlacementOptions,
-    trip_filter: TripFilter,
-    workers: int,
-) -> Iterator[tuple[Placement, Counter]]:
-    """:func:`_place_piece` of every piece in ``workers`` forked processes (the network
-    inherited), in the pieces' order, at most ``2 * PIECES * workers`` out at a time."""
-    context = mp.get_context("fork")
-    with ProcessPoolExecutor(workers, context, _share, (net, options, trip_filter)) as pool:
-        out: deque = deque()
-        for piece in pieces:
-            out.append(pool.submit(_place_shared, piece))
-            if len(out) >= 2 * PIECES * workers:
-                yield out.popleft().result()
-        while out:
-            yield out.popleft().result()
 
 
 def _place_piece(trips, net, options, trip_filter) -> tuple[Placement, Counter]:
