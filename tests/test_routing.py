@@ -1,6 +1,7 @@
 import numpy as np
 from synthetic import make_trips, shortest_routes
 
+from sumo_scaling.calibration.methods import used_columns
 from sumo_scaling.core.matching import Candidates, EdgeMatcher
 from sumo_scaling.core.network import load_network
 from sumo_scaling.core.routing import Router
@@ -46,6 +47,21 @@ def test_same_edge_forward_and_loop(grid_net):
     assert loop[0] == e and loop[-1] == e and len(loop) >= 4
     m = routes.matrix(net.n_edges)
     np.testing.assert_allclose(m[0].sum(), 90.0 / length)
+
+
+def test_float_noise_shares_are_left_out_of_the_route_matrix(grid_net):
+    """A pickup at the very end of its edge drives none of it: the route starts on that edge, but
+    the matrix holds no share of it, so the fits do not take the edge for observed."""
+    net = load_network(grid_net)
+    o, d = 5, 12
+    at_end = net.length_m[o] * (1 - 1e-12)
+    routes = Router(net).route(_single([o, o], [at_end, 10.0]), _single([d, d], [50.0, 50.0]))
+    assert routes.ok.all()
+    assert routes.edges[routes.ptr[0]] == o
+    m = routes.matrix(net.n_edges)
+    assert m[0, o] == 0 and m[1, o] > 0
+    assert o not in used_columns(m[:1], net.free_flow_time_s)[0]
+    np.testing.assert_allclose(m[0] @ net.length_m, (m[1] @ net.length_m) - (at_end - 10.0))
 
 
 def test_route_matrix_fractions_match_distance(midtown_net):

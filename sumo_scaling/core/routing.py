@@ -23,6 +23,11 @@ from .progress import progress_bar
 #: Slack of the bounded search: routes longer than 2 x recorded distance + this are not examined
 #: unless no shorter candidate pair exists.
 DETOUR_SLACK_M = 2000.0
+#: Least share of an edge in a route's matrix: a pickup at the very end of its edge (or a drop-off
+#: at the very start) leaves a share of float noise, and an edge with only such shares would
+#: count as observed while no trip time says anything about it (SSM gave those the middle of
+#: their bounds, 13x free flow on Manhattan).
+MIN_SHARE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -45,8 +50,11 @@ class Routes:
     frac: np.ndarray
 
     def matrix(self, n_edges: int, rows: np.ndarray | None = None) -> sp.csr_matrix:
-        """Sparse (routes x edges) matrix of traversed edge fractions."""
-        m = sp.csr_matrix((self.frac, self.edges, self.ptr), shape=(len(self.ptr) - 1, n_edges))
+        """Sparse (routes x edges) matrix of traversed edge fractions, those below
+        :data:`MIN_SHARE` left out."""
+        share = np.where(self.frac < MIN_SHARE, 0.0, self.frac)
+        m = sp.csr_matrix((share, self.edges, self.ptr), shape=(len(self.ptr) - 1, n_edges))
+        m.eliminate_zeros()
         return m if rows is None else m[rows]
 
 
