@@ -13,6 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.errors import InputError
+from .edge_groups import solve_grouped
 from .problem import EdgeTerms
 from .solvers import DEFAULT_SOLVER, SOLVERS, solve_absolute, solve_squares
 
@@ -64,7 +65,9 @@ def fit_mfm(a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms) -> Fit:
 def fit_edges(
     method: str, a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms, solver: str | None = None
 ) -> Fit:
-    """Fit one period with MFM, SSM or ASM; unobserved edges get NaN (see :func:`fill`)."""
+    """Fit one period with MFM, SSM or ASM; unobserved edges get NaN (see :func:`fill`). SSM
+    and ASM solve for each group of edges the routes only drive together, whose edges then
+    share one factor (:func:`~.edge_groups.solve_grouped`)."""
     if method not in ("mfm", "ssm", "asm"):
         raise InputError(f"fit_edges fits mfm, ssm or asm, not {method!r}")
     if method == "mfm":
@@ -75,7 +78,7 @@ def fit_edges(
     used, m = used_columns(a, edges.free_time_s)
     lo, hi = np.ones(len(used)), edges.upper[used]
     solve = solve_squares if method == "ssm" else solve_absolute
-    x = solve(m, np.asarray(t_s, float), lo, hi, solver)
+    x = solve_grouped(solve, m, np.asarray(t_s, float), lo, hi, solver)
     return observed_fit(edges.n_edges, used, np.clip(x, lo, hi))
 
 

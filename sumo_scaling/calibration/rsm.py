@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .edge_groups import solve_grouped
 from .methods import Fit, fill, observed_fit, used_columns
 from .problem import EdgeTerms
 from .rsm_huber import HuberQp, pace_prior
@@ -85,12 +86,17 @@ class RsmProblem:
         observations on; at λ = 0, with at least half as many observations as edges), solved
         first by the certified first-order path (:func:`first_order_box_lsq`, to ``tol`` or
         :data:`FIRST_ORDER_GAP`), except SSM's exact fit (λ = 0 without ``tol``); otherwise, or
-        without a certificate, by Clarabel.
+        without a certificate, by Clarabel. At λ = 0 (SSM), over the edge groups as
+        :func:`~.methods.fit_edges` fits SSM.
         """
         if np.isfinite(huber_s):
             return self.solve_huber(strength, huber_s, tol)
+        if strength <= 0:
+            x = solve_grouped(_squares_fit, self.m, self.t, self.lo, self.hi, tol)
+            self._last = x = np.clip(x, self.lo, self.hi)
+            return x
         x = None
-        if (strength > 0 or tol is not None) and use_first_order(self.m, strength > 0):
+        if use_first_order(self.m, prior=True):
             penalty, n_free = self._prior_terms(strength)
             gap = FIRST_ORDER_GAP if tol is None else tol
             x = first_order_box_lsq(
@@ -167,6 +173,15 @@ class RsmProblem:
             upper = self._penalty()
             self._penalty_whole = (upper + sp.triu(upper, k=1).T).tocsr()
         return self._penalty_whole
+
+
+def _squares_fit(m: sp.csr_matrix, t: np.ndarray, lo, hi, tol: float | None) -> np.ndarray:
+    """SSM's factors: to ``tol`` by the certified first-order path where
+    :func:`~.solvers.use_first_order` says, else (or without a certificate) by Clarabel."""
+    x = None
+    if tol is not None and use_first_order(m, prior=False):
+        x = first_order_box_lsq(m, t, lo, hi, None, 0, tol)
+    return clarabel_bounded_lsq(m, t, lo, hi, tol) if x is None else x[: m.shape[1]]
 
 
 def fit_rsm(
