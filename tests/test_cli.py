@@ -285,6 +285,7 @@ def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
         ("rsm_smoothings = []", "RSM smoothings must be non-negative numbers, got []"),
         ("rsm_window_periods = 2.5", "rsm_window_periods must be a whole number, got 2.5"),
         ("folds = 2.5", "folds must be a whole number, got 2.5"),
+        ("jobs = -2", "jobs must be 0 (one per core) or a number of processes, got -2"),
     )
     for line, message in cases:
         bad.write_text(

@@ -67,6 +67,10 @@ class CalibrationConfig:
         ):
             if not value > 0:
                 raise InputError(f"{name} must be positive, got {value}")
+        if self.jobs < 0:
+            raise InputError(
+                f"jobs must be 0 (one per core) or a number of processes, got {self.jobs}"
+            )
         if self.folds < 0 or self.folds == 1:
             raise InputError(
                 f"folds must be 0 (no held-out evaluation) or at least 2, got {self.folds}"
