@@ -61,10 +61,9 @@ class EdgeGroups:
     def matrix(self, m: sp.spmatrix) -> sp.csr_matrix:
         """One column per group, for a factor-like variable w: the group's times
         Σ_j m[:, j] x_j are w times the sum of its columns."""
-        total = np.bincount(self.group, self.scale, self.n_groups)
         first = sp.csc_matrix(m)[:, self.first]
         ratio = np.divide(
-            total,
+            self._total(),
             self.scale[self.first],
             out=np.ones(self.n_groups),
             where=self.scale[self.first] > 0,

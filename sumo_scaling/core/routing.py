@@ -25,8 +25,7 @@ from .progress import progress_bar
 DETOUR_SLACK_M = 2000.0
 #: Least share of an edge in a route's matrix: a pickup at the very end of its edge (or a drop-off
 #: at the very start) leaves a share of float noise, and an edge with only such shares would
-#: count as observed while no trip time says anything about it (SSM gave those the middle of
-#: their bounds, 13x free flow on Manhattan).
+#: count as observed while no trip time says anything about it.
 MIN_SHARE = 1e-6
 
 
