@@ -181,7 +181,7 @@ def _squares_fit(m: sp.csr_matrix, t: np.ndarray, lo, hi, tol: float | None) -> 
     x = None
     if tol is not None and use_first_order(m, prior=False):
         x = first_order_box_lsq(m, t, lo, hi, None, 0, tol)
-    return clarabel_bounded_lsq(m, t, lo, hi, tol) if x is None else x[: m.shape[1]]
+    return clarabel_bounded_lsq(m, t, lo, hi, tol) if x is None else x
 
 
 def fit_rsm(
