@@ -29,6 +29,18 @@ def test_build_west_oakland_and_cache(root, tmp_path):
     assert np.all(net.arc_via_length_m >= 0)
 
 
+def test_concurrent_imports_into_one_cache_each_leave_a_whole_network(root, tmp_path):
+    from concurrent.futures import ProcessPoolExecutor
+
+    osm = root / "nets" / "west-oakland" / "west-oakland.osm.gz"
+    net_file = tmp_path / "wo.net.xml.gz"
+    with ProcessPoolExecutor(4) as pool:
+        built = list(pool.map(build_network, [osm] * 4, [net_file] * 4))
+    assert built == [net_file] * 4
+    assert load_network(net_file).n_edges > 20
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")], "temporary files"
+
+
 def test_loaded_arrays_are_kept_beside_the_network_while_its_bytes_stay(grid_net, tmp_path):
     from sumo_scaling.core import network
 

@@ -13,11 +13,14 @@ from pathlib import Path
 import pandas as pd
 
 
-def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp_path)`` and rename the temporary file onto ``path``."""
+def write_atomic(
+    path: str | os.PathLike, write: Callable[[Path], None], suffix: str = ".tmp"
+) -> Path:
+    """Call ``write(tmp_path)`` and rename the temporary file onto ``path``; the temporary
+    file's name is unique to the call and ends with ``suffix``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         write(Path(tmp))

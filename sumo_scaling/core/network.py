@@ -22,7 +22,7 @@ import pyproj
 import scipy.sparse as sp
 
 from .errors import InputError, require_file
-from .files import write_atomic
+from .files import write_atomic, write_text_atomic
 from .progress import status
 
 VCLASS = "passenger"
@@ -112,28 +112,24 @@ def build_network(
     key = digest.hexdigest()
     if not force and net_file.is_file() and key_file.is_file() and key_file.read_text() == key:
         return net_file
-    net_file.parent.mkdir(parents=True, exist_ok=True)
     status(progress, f"netconvert: importing {osm_file.name} into {net_file.name} ...")
-    tmp = net_file.with_name(f".{net_file.name}.tmp.net.xml.gz")
-    cmd = [
-        sumo_binary("netconvert"),
-        "-c",
-        str(config_file),
-        "--osm-files",
-        str(osm_file),
-        "-o",
-        str(tmp),
-        "--no-warnings",
-    ]
+    cmd = [sumo_binary("netconvert"), "-c", str(config_file), "--osm-files", str(osm_file)]
     if speeds_file is not None:
         cmd += ["--type-files", f"{_default_typemap()},{speeds_file}"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        tmp.unlink(missing_ok=True)
-        last = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
-        raise InputError(f"netconvert failed on {osm_file}: {last}")
-    tmp.replace(net_file)
-    key_file.write_text(key)
+
+    def convert(tmp: Path) -> None:
+        proc = subprocess.run(
+            [*cmd, "-o", str(tmp), "--no-warnings"], capture_output=True, text=True
+        )
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
+            raise InputError(f"netconvert failed on {osm_file}: {last}")
+
+    # netconvert compresses by the name's ending; concurrent imports each write their own file
+    write_atomic(
+        net_file, convert, suffix=".net.xml.gz" if net_file.suffix == ".gz" else ".net.xml"
+    )
+    write_text_atomic(key_file, key)
     return net_file
 
 
