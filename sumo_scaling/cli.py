@@ -66,7 +66,11 @@ def _cmd_net(args: argparse.Namespace) -> None:
     from .core.network import build_network, load_network
 
     net_file = build_network(
-        args.osm_file, args.output, args.config, force=args.force, progress=not args.quiet
+        args.osm_file,
+        net_file=args.output,
+        config_file=args.config,
+        force=args.force,
+        progress=not args.quiet,
     )
     net = load_network(net_file)
     print(

@@ -31,8 +31,8 @@ def midtown_net(tmp_path_factory) -> Path:
     src = ROOT / "nets" / "midtown-manhattan"
     return build_network(
         src / "midtown-manhattan-drive_2025-01-25.osm.gz",
-        d / "midtown.net.xml.gz",
-        src / "netconvert.netccfg",
+        net_file=d / "midtown.net.xml.gz",
+        config_file=src / "netconvert.netccfg",
     )
 
 

@@ -9,9 +9,9 @@ from sumo_scaling.core.network import build_network, load_network, sumo_binary
 
 def test_build_west_oakland_and_cache(root, tmp_path):
     osm = root / "nets" / "west-oakland" / "west-oakland.osm.gz"
-    net_file = build_network(osm, tmp_path / "wo.net.xml.gz")
+    net_file = build_network(osm, net_file=tmp_path / "wo.net.xml.gz")
     stamp = net_file.stat().st_mtime_ns
-    assert build_network(osm, tmp_path / "wo.net.xml.gz") == net_file
+    assert build_network(osm, net_file=tmp_path / "wo.net.xml.gz") == net_file
     assert net_file.stat().st_mtime_ns == stamp, "unchanged inputs must reuse the cached network"
     cfg = tmp_path / "changed.netccfg"
     cfg.write_text(
@@ -19,7 +19,7 @@ def test_build_west_oakland_and_cache(root, tmp_path):
         .read_text()
         .replace('<geometry.remove value="true"/>', "")
     )
-    build_network(osm, tmp_path / "wo.net.xml.gz", cfg)
+    build_network(osm, net_file=tmp_path / "wo.net.xml.gz", config_file=cfg)
     assert net_file.stat().st_mtime_ns != stamp, "changed options must rebuild"
     net = load_network(net_file)
     assert net.n_edges > 20
@@ -31,11 +31,12 @@ def test_build_west_oakland_and_cache(root, tmp_path):
 
 def test_concurrent_imports_into_one_cache_each_leave_a_whole_network(root, tmp_path):
     from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
 
     osm = root / "nets" / "west-oakland" / "west-oakland.osm.gz"
     net_file = tmp_path / "wo.net.xml.gz"
     with ProcessPoolExecutor(4) as pool:
-        built = list(pool.map(build_network, [osm] * 4, [net_file] * 4))
+        built = list(pool.map(partial(build_network, net_file=net_file), [osm] * 4))
     assert built == [net_file] * 4
     assert load_network(net_file).n_edges > 20
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")], "temporary files"

@@ -59,6 +59,7 @@ def _sumo_version() -> str:
 
 def build_network(
     osm_file: str | Path,
+    *,
     net_file: str | Path | None = None,
     config_file: str | Path | None = None,
     force: bool = False,
