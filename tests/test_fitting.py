@@ -217,8 +217,8 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
 
 def test_screened_asm_reaches_the_whole_lps_optimum(midtown_net, root, monkeypatch):
     """On the real June burst: ASM's LP over a few trips, the others' signs guessed, needs more
-    than one round and reaches the whole LP's objective; out of rounds, or when HiGHS fails on a
-    round, the whole LP is solved."""
+    than one round, each from the previous one's basis, and reaches the whole LP's objective;
+    out of rounds, or when HiGHS fails on a round, the whole LP is solved."""
     from sumo_scaling.calibration import solvers
     from sumo_scaling.calibration.methods import used_columns
 
@@ -232,30 +232,41 @@ def test_screened_asm_reaches_the_whole_lps_optimum(midtown_net, root, monkeypat
 
     best = value(solvers._absolute_by_dual_lp(m, t, lo, hi))
     monkeypatch.setattr(solvers, "ABS_SCREEN_ROWS_PER_EDGE", 0.1)
-    rounds = []
-    real = solvers._dual_lp
-    monkeypatch.setattr(solvers, "_dual_lp", lambda *args: rounds.append(1) or real(*args))
+    rounds, whole = [], []
+    real_round, real_whole = solvers.ScreenedDualLp.solve, solvers._absolute_by_dual_lp
+
+    def counted_round(self):
+        rounds.append((len(self.rows), len(self.cols)))
+        return real_round(self)
+
+    monkeypatch.setattr(solvers.ScreenedDualLp, "solve", counted_round)
+    monkeypatch.setattr(
+        solvers, "_absolute_by_dual_lp", lambda *args: whole.append(1) or real_whole(*args)
+    )
     screened = solvers._absolute_by_screening(m, t, lo, hi)
     assert screened is not None and len(rounds) >= 2
-    assert value(screened) <= best * (1 + 1e-6)
+    assert all(np.greater_equal(later, earlier).all() for earlier, later in zip(rounds, rounds[1:]))
+    assert rounds[-1][0] < len(t), "trips were left out of the LP"
+    assert value(screened) <= best * (1 + 1e-9)
     monkeypatch.setattr(solvers, "ABS_SCREEN_ROUNDS", 1)
     assert solvers._absolute_by_screening(m, t, lo, hi) is None
-    for name in ("HIGHS_IPM_ABOVE", "DUAL_LP_ABOVE", "ABS_SCREEN_ABOVE"):
-        monkeypatch.setattr(solvers, name, 0.0)
+    monkeypatch.setattr(solvers, "ABS_SCREEN_FROM", 0)
+    monkeypatch.setattr(solvers, "HIGHS_IPM_ABOVE", 0)
+    monkeypatch.setattr(solvers, "DUAL_LP_ABOVE", 0.0)
     rounds.clear()
-    assert value(solvers.solve_absolute(m, t, lo, hi, "highs")) <= best * (1 + 1e-6)
-    assert len(rounds) == 2  # the screening's one round, then the whole LP
+    assert value(solvers.solve_absolute(m, t, lo, hi, "highs")) <= best * (1 + 1e-9)
+    assert len(rounds) == 1 and len(whole) == 1  # the screening's one round, then the whole LP
 
-    def fails_first(*args):
+    def fails(self):
         rounds.append(1)
-        if len(rounds) == 1:
-            raise solvers.FitError("HiGHS failed")
-        return real(*args)
+        raise solvers.FitError("HiGHS failed")
 
-    monkeypatch.setattr(solvers, "_dual_lp", fails_first)
+    monkeypatch.setattr(solvers, "ABS_SCREEN_ROUNDS", 8)
+    monkeypatch.setattr(solvers.ScreenedDualLp, "solve", fails)
     rounds.clear()
-    assert value(solvers.solve_absolute(m, t, lo, hi, "highs")) <= best * (1 + 1e-6)
-    assert len(rounds) == 2  # a failed round leaves the whole LP to solve
+    whole.clear()
+    assert value(solvers.solve_absolute(m, t, lo, hi, "highs")) <= best * (1 + 1e-9)
+    assert len(rounds) == 1 and len(whole) == 1  # a failed round leaves the whole LP to solve
 
 
 def _june_burst_busiest_period(midtown_net, root):

@@ -21,9 +21,10 @@ HIGHS_IPM_ABOVE = 2000
 #: (one row per edge) instead of the primal (one row per observation): 3.2x faster at 7
 #: observations per edge, 1.1-1.35x at 1.06-1.33, 0.9x at 0.83 (README, benchmarks).
 DUAL_LP_ABOVE = 1.0
-#: With more observations than this per used edge, ASM's LP is screened
-#: (:func:`_absolute_by_screening`): 1.7x faster at 7 observations per edge, 4.4x at 12.5 (README).
-ABS_SCREEN_ABOVE = 4.0
+#: From this many observations on, ASM's default solver screens its LP
+#: (:func:`_absolute_by_screening`): faster than the whole LP from 800 observations on, slower
+#: up to 600 (README).
+ABS_SCREEN_FROM = 700
 #: Trips per used edge whose residuals keep their absolute value in a screened LP.
 ABS_SCREEN_ROWS_PER_EDGE = 1.0
 #: δ (s) and L-BFGS-B iterations of the Huber fit that guesses a screened LP's signs and bounds.
@@ -125,14 +126,20 @@ def solve_squares(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarra
 
 
 def solve_absolute(m: sp.csr_matrix, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, solver: str):
+    """ASM's factors: with ``highs``, screened from :data:`ABS_SCREEN_FROM` observations on,
+    else (or where the screening does not certify) the whole LP by HiGHS, as with
+    ``highs-ipm`` (interior point, on the LP's dual with more observations than edges) and
+    ``highs-ds`` (dual simplex); ``cvxpy``: the modelling layer's default solver."""
     if not solver.startswith("highs"):
         return _cvxpy_solve(m, t, lo, hi, loss="abs")
     n, k = m.shape
     if solver == "highs":
+        x = _absolute_by_screening(m, t, lo, hi) if n >= ABS_SCREEN_FROM else None
+        if x is not None:
+            return x
         solver = "highs-ipm" if n > HIGHS_IPM_ABOVE else "highs-ds"
     if solver == "highs-ipm" and n > DUAL_LP_ABOVE * k:
-        x = _absolute_by_screening(m, t, lo, hi) if n > ABS_SCREEN_ABOVE * k else None
-        return _absolute_by_dual_lp(m, t, lo, hi) if x is None else x
+        return _absolute_by_dual_lp(m, t, lo, hi)
     return _absolute_by_primal_lp(m, t, lo, hi, solver)
 
 
@@ -181,8 +188,9 @@ def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
     absolute residual is its residual times its sign, a linear term. Its result is the whole
     LP's optimum when the whole LP's duality gap, with the other trips' duals at their signs,
     is within :data:`ABS_SCREEN_GAP`. Otherwise the trips whose residuals changed sign and the
-    edges whose reduced costs pull them inside join the LP, for up to :data:`ABS_SCREEN_ROUNDS`
-    rounds; None when none certifies or HiGHS fails on one.
+    edges whose reduced costs pull them inside join the LP (:class:`ScreenedDualLp`, which
+    restarts from the previous round's basis), for up to :data:`ABS_SCREEN_ROUNDS` rounds; None
+    when none certifies or HiGHS fails on one.
     """
     n, k = m.shape
     huber = BoxLeastSquares(m, t, lo, hi, None, 0, np.full(n, ABS_GUESS_HUBER_S))
@@ -194,17 +202,18 @@ def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
     kept = np.zeros(n, bool)
     kept[np.argsort(np.abs(r), kind="stable")[: int(ABS_SCREEN_ROWS_PER_EDGE * k)]] = True
     b, u = t - m @ lo, hi - lo
+    lp = ScreenedDualLp(m, b, u, sign)
+    new_rows, new_cols = np.flatnonzero(kept), np.flatnonzero(~at_lo)
     for _ in range(ABS_SCREEN_ROUNDS):
-        rows, cols = np.flatnonzero(kept), np.flatnonzero(~at_lo)
-        linear = -(m[np.flatnonzero(~kept)][:, cols].T @ sign[~kept])
+        lp.add(new_rows, new_cols)
         try:
-            z, y_kept = _dual_lp(m[rows][:, cols], b[rows], u[cols], linear)
+            z, y_kept = lp.solve()
         except FitError:
             return None
         x = lo.copy()
-        x[cols] += z
+        x[lp.cols] += z
         y = sign.copy()
-        y[rows] = y_kept
+        y[lp.rows] = y_kept
         r, reduced = t - m @ x, mt @ y
         primal = float(np.abs(r).sum())
         gap = primal - float(b @ y - u @ np.maximum(reduced, 0.0))
@@ -213,9 +222,123 @@ def _absolute_by_screening(m, t, lo, hi) -> np.ndarray | None:
         flipped, freed = ~kept & (sign * r <= 0) & (r != 0), at_lo & (reduced > 0)
         if not (flipped.any() or freed.any()):
             return None
+        new_rows, new_cols = np.flatnonzero(flipped), np.flatnonzero(freed)
         kept |= flipped
         at_lo &= ~freed
     return None
+
+
+class ScreenedDualLp:
+    """:func:`_dual_lp` over some trips (``rows``) and edges (``cols``) of ``m``, the other
+    trips' duals fixed at ``sign``: max bᵀy − uᵀs s.t. m_rowsᵀ y − s <= −(m_othersᵀ sign) on
+    the cols, −1 <= y <= 1, s >= 0, in one HiGHS model that trips and edges join
+    (:meth:`add`). The first solve is by interior point and crossover (by the simplex up to
+    :data:`HIGHS_IPM_ABOVE` trips); each later one by the simplex from the previous basis,
+    the joining trips' duals starting at their signs."""
+
+    def __init__(self, m: sp.csr_matrix, b: np.ndarray, u: np.ndarray, sign: np.ndarray):
+        import highspy
+
+        self.m, self.mc, self.b, self.u, self.sign = m, m.tocsc(), b, u, sign
+        self.sign_sum = m.T @ sign  # each edge's m_cᵀ sign over every trip
+        self.rows = np.zeros(0, np.int64)
+        self.cols = np.zeros(0, np.int64)
+        self._y_at = np.zeros(0, np.int32)  # the LP column of each of rows' duals
+        self._rhs = np.zeros(0)
+        self._highs = highspy.Highs()
+        self._highs.setOptionValue("output_flag", False)
+        self._solved = False
+
+    def add(self, rows: np.ndarray, cols: np.ndarray) -> None:
+        """Trips ``rows`` and edges ``cols`` (none of them in the LP yet) join it."""
+        if len(rows):
+            self._add_rows(rows)
+        if len(cols):
+            self._add_cols(cols)
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray]:
+        """z of the cols (minus their constraints' duals, within 0..u) and y of the rows."""
+        import highspy
+
+        h = self._highs
+        big = len(self.rows) > HIGHS_IPM_ABOVE
+        h.setOptionValue("solver", "ipm" if big and not self._solved else "simplex")
+        h.run()
+        status = h.getModelStatus()
+        if status != highspy.HighsModelStatus.kOptimal:
+            raise FitError(f"HiGHS failed: {h.modelStatusToString(status)}")
+        self._solved = True
+        solution = h.getSolution()
+        z = np.clip(-np.asarray(solution.row_dual), 0.0, self.u[self.cols])
+        return z, np.asarray(solution.col_value)[self._y_at]
+
+    def _add_rows(self, rows: np.ndarray) -> None:
+        """The trips' duals as columns in the cols' constraints, whose right-hand sides no
+        longer count them; in the basis at their signs."""
+        import highspy
+
+        h = self._highs
+        first = h.getNumCol()
+        entries = self.m[rows][:, self.cols].T.tocsc()  # cols x rows
+        n = len(rows)
+        h.addCols(
+            n,
+            -self.b[rows],
+            np.full(n, -1.0),
+            np.ones(n),
+            entries.nnz,
+            entries.indptr[:-1].astype(np.int32),
+            entries.indices.astype(np.int32),
+            entries.data,
+        )
+        self._rhs = self._rhs + entries @ self.sign[rows]
+        if len(self.cols):
+            at = np.arange(len(self.cols), dtype=np.int32)
+            h.changeRowsBounds(len(at), at, np.full(len(at), -highspy.kHighsInf), self._rhs)
+        if self._solved:
+            basis = h.getBasis()
+            status = list(basis.col_status)
+            upper, lower = highspy.HighsBasisStatus.kUpper, highspy.HighsBasisStatus.kLower
+            for j, q in enumerate(rows):
+                status[first + j] = upper if self.sign[q] > 0 else lower
+            basis.col_status = status
+            h.setBasis(basis)
+        self.rows = np.concatenate([self.rows, rows])
+        self._y_at = np.concatenate([self._y_at, first + np.arange(n, dtype=np.int32)])
+
+    def _add_cols(self, cols: np.ndarray) -> None:
+        """The edges' s as columns and their constraints as rows over every dual y."""
+        import highspy
+
+        h, n = self._highs, len(cols)
+        first = h.getNumCol()
+        h.addCols(
+            n,
+            self.u[cols],
+            np.zeros(n),
+            np.full(n, highspy.kHighsInf),
+            0,
+            np.zeros(n, np.int32),
+            np.zeros(0, np.int32),
+            np.zeros(0),
+        )
+        entries = self.mc[:, cols][self.rows].T.tocsr()  # cols x rows
+        rhs = -self.sign_sum[cols] + entries @ self.sign[self.rows]
+        duals = sp.csr_matrix(
+            (entries.data, self._y_at[entries.indices], entries.indptr), shape=(n, first)
+        )
+        coefficients = sp.hstack([duals, -sp.identity(n)], format="csr")
+        h.addRows(
+            n,
+            np.full(n, -highspy.kHighsInf),
+            rhs,
+            coefficients.nnz,
+            coefficients.indptr[:-1].astype(np.int32),
+            coefficients.indices.astype(np.int32),
+            coefficients.data,
+        )
+        self.cols = np.concatenate([self.cols, cols])
+        self._rhs = np.concatenate([self._rhs, rhs])
 
 
 def _highs(c, lower, upper, method: str, **constraints):
