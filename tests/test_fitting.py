@@ -322,6 +322,30 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
     np.testing.assert_allclose(objective(problem, 10.0, x), objective(problem, 10.0, exact))
 
 
+def test_newton_polish_holds_variables_a_rounding_off_their_bounds():
+    """Newton steps from near a box least-squares optimum certify it when the variables at
+    their upper bound come back a rounding below it (as from L-BFGS-B's scaled variables),
+    rather than stepping them out of the box."""
+    from scipy.optimize import lsq_linear
+
+    from sumo_scaling.calibration.solvers import BoxLeastSquares
+
+    rng = np.random.default_rng(0)
+    n, k = 80, 30
+    m = sp.random(n, k, 0.2, "csr", random_state=rng, data_rvs=lambda s: rng.uniform(10, 100, s))
+    lo, hi = np.ones(k), np.full(k, 2.0)
+    t = m @ rng.uniform(1.0, 2.3, k) + rng.normal(0.0, 5.0, n)
+    exact = lsq_linear(m.toarray(), t, bounds=(lo, hi), tol=1e-14, method="bvls").x
+    problem = BoxLeastSquares(m, t, lo, hi, None, 0)
+    pushed_up = (exact >= hi - 1e-9) & (problem.value_grad(exact)[1] < 0)
+    start = np.clip(exact * (1 + 1e-4 * rng.standard_normal(k)), lo, hi)
+    start[pushed_up] = hi[pushed_up] * (1 - 16 * np.finfo(float).eps)
+    assert pushed_up.sum() >= 5
+    z = problem.newton_polished(start, 1e-9, steps=10)
+    assert z is not None
+    np.testing.assert_allclose(z, exact, atol=1e-6)
+
+
 def _rsm_objective(m, t, penalty, x: np.ndarray, huber_s: float = np.inf) -> float:
     """The trips' loss (squares, or Huber's at δ = ``huber_s``) plus ½ zᵀ penalty z with the cell
     paces at their best for factors x (``penalty`` None: no prior)."""

@@ -82,8 +82,8 @@ class RsmProblem:
         """Factors of the used edges at λ = ``strength``; ``tol`` as in :class:`ClarabelQp`;
         with Huber's loss at a finite δ = ``huber_s``, by :meth:`solve_huber`.
 
-        Where :func:`~.solvers.use_first_order` says (with the prior, from a few hundred
-        observations on; at λ = 0, with at least half as many observations as edges), solved
+        Where :func:`~.solvers.use_first_order` says (from a few hundred observations on; at
+        λ = 0, also with more than half as many observations as edges), solved
         first by the certified first-order path (:func:`first_order_box_lsq`, to ``tol`` or
         :data:`FIRST_ORDER_GAP`), except SSM's exact fit (λ = 0 without ``tol``); otherwise, or
         without a certificate, by Clarabel. At λ = 0 (SSM), over the edge groups as

@@ -55,9 +55,10 @@ SCREEN_GUESS_ITERATIONS = 300
 SCREEN_ROUNDS = 8
 
 
-#: From this many observations on, RSM's fits with the prior (λ > 0) go first through the
-#: certified first-order path, whatever the observations per edge: 2-9x faster than Clarabel
-#: from 858 observations on, 2x slower at 352-493 (README).
+#: From this many observations on, RSM's fits go first through the certified first-order path,
+#: whatever the observations per edge: with the prior (λ > 0), 2-9x faster than Clarabel from
+#: 858 observations on, 2x slower at 352-493 (README); without (λ = 0, to the inner validation's
+#: tolerance), 2.5-4x faster from 1,674 observations on, as fast at 542-856 (benchmark).
 FIRST_ORDER_FROM = 700
 #: Relative optimality gap the first-order path certifies before its result is used.
 FIRST_ORDER_GAP = 1e-6
@@ -74,6 +75,8 @@ POLISH_CG_ITERATIONS = 200
 POLISH_CG_RTOL = 0.1
 #: Halvings of a Newton step that does not lower F before the polish gives up.
 POLISH_HALVINGS = 8
+#: Relative distance from a bound within which the Newton polish holds a variable at it.
+BOUND_ROUNDING = 1e-12
 #: Newton steps tried before L-BFGS-B from a close start (a window's joint fit from its periods'
 #: own fits): about twice as fast there (benchmark).
 WARM_NEWTON_STEPS = 10
@@ -92,11 +95,11 @@ def use_normal_equations(m: sp.spmatrix) -> bool:
 
 
 def use_first_order(m: sp.spmatrix, prior: bool) -> bool:
-    """Whether a fit goes first through the certified first-order path: with RSM's prior (well
-    conditioned) from :data:`FIRST_ORDER_FROM` observations on; without, with more observations
+    """Whether a fit goes first through the certified first-order path: from
+    :data:`FIRST_ORDER_FROM` observations on; without RSM's prior, also with more observations
     than :data:`NORMAL_EQUATIONS_ABOVE` per edge."""
     n, k = m.shape
-    return n >= FIRST_ORDER_FROM if prior else n > NORMAL_EQUATIONS_ABOVE * k
+    return n >= FIRST_ORDER_FROM or (not prior and n > NORMAL_EQUATIONS_ABOVE * k)
 
 
 class FitError(RuntimeError):
@@ -679,12 +682,8 @@ class BoxLeastSquares:
         if penalty is not None:
             diag += penalty.diagonal()
         self.scale = np.sqrt(np.maximum(diag, 1e-12 * max(float(diag.max()), 1.0)))
-        self.bounds = np.column_stack(
-            [
-                np.concatenate([lo, np.full(n_free, -np.inf)]),
-                np.concatenate([hi, np.full(n_free, np.inf)]),
-            ]
-        )
+        self.lower = np.concatenate([lo, np.full(n_free, -np.inf)])
+        self.upper = np.concatenate([hi, np.full(n_free, np.inf)])
         self._chol = sla.cho_factor(penalty[self.k :, self.k :].toarray()) if n_free else None
         self._coupling = penalty[self.k :, : self.k] if n_free else None
 
@@ -712,15 +711,16 @@ class BoxLeastSquares:
 
     def lbfgsb(self, start: np.ndarray, iterations: int, callback=None) -> np.ndarray:
         """z after up to ``iterations`` L-BFGS-B iterations from z = ``start``, on the scaled
-        variables (which ``callback`` gets)."""
-        from scipy.optimize import minimize
+        variables (which ``callback`` gets); the bounds as a ``Bounds``, which scipy converts
+        with fewer loops over the variables than an array of pairs."""
+        from scipy.optimize import Bounds, minimize
 
         res = minimize(
             self.scaled_value_grad,
             start * self.scale,
             jac=True,
             method="L-BFGS-B",
-            bounds=self.bounds * self.scale[:, None],
+            bounds=Bounds(self.lower * self.scale, self.upper * self.scale),
             callback=callback,
             options={"maxiter": iterations, "ftol": 0.0, "gtol": 0.0, "maxcor": 10},
         )
@@ -758,6 +758,13 @@ class BoxLeastSquares:
         value, fw, _ = self.gap(z)
         return z if fw <= rel_gap * value else None
 
+    def at_bounds(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which of x are at their lower and upper bounds, within :data:`BOUND_ROUNDING`
+        relative (L-BFGS-B's scaled variables come back a rounding off their bounds)."""
+        lo, hi = self.lo, self.hi
+        near = BOUND_ROUNDING * np.maximum(np.abs(np.where(np.isfinite(hi), hi, lo)), 1.0)
+        return x <= lo + near, x >= hi - near
+
     def newton_polished(
         self, z: np.ndarray, rel_gap: float, steps: int | None = None
     ) -> np.ndarray | None:
@@ -773,7 +780,8 @@ class BoxLeastSquares:
             if fw <= rel_gap * value:
                 return z
             held = np.zeros(self.n, bool)
-            held[:k] = ((z[:k] <= self.lo) & (grad[:k] > 0)) | ((z[:k] >= self.hi) & (grad[:k] < 0))
+            at_lo, at_hi = self.at_bounds(z[:k])
+            held[:k] = (at_lo & (grad[:k] > 0)) | (at_hi & (grad[:k] < 0))
             moving = np.flatnonzero(~held)
             if not np.any(grad[moving]):
                 return None
