@@ -58,7 +58,7 @@ SCREEN_ROUNDS = 8
 #: From this many observations on, RSM's fits go first through the certified first-order path,
 #: whatever the observations per edge: with the prior (λ > 0), 2-9x faster than Clarabel from
 #: 858 observations on, 2x slower at 352-493 (README); without (λ = 0, to the inner validation's
-#: tolerance), 2.5-4x faster from 1,674 observations on, as fast at 542-856 (benchmark).
+#: tolerance), 2.5-4x faster from 1,674 observations on, as fast at 542-856 (README).
 FIRST_ORDER_FROM = 700
 #: Relative optimality gap the first-order path certifies before its result is used.
 FIRST_ORDER_GAP = 1e-6
@@ -762,8 +762,10 @@ class BoxLeastSquares:
         """Which of x are at their lower and upper bounds, within :data:`BOUND_ROUNDING`
         relative (L-BFGS-B's scaled variables come back a rounding off their bounds)."""
         lo, hi = self.lo, self.hi
-        near = BOUND_ROUNDING * np.maximum(np.abs(np.where(np.isfinite(hi), hi, lo)), 1.0)
-        return x <= lo + near, x >= hi - near
+        with np.errstate(invalid="ignore"):  # infinite bounds: never at them
+            at_lo = x <= lo + BOUND_ROUNDING * np.maximum(np.abs(lo), 1.0)
+            at_hi = x >= hi - BOUND_ROUNDING * np.maximum(np.abs(hi), 1.0)
+        return at_lo, at_hi
 
     def newton_polished(
         self, z: np.ndarray, rel_gap: float, steps: int | None = None
