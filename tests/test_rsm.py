@@ -357,3 +357,48 @@ def test_a_failed_window_is_fitted_period_by_period(big_grid, tmp_path, monkeypa
     assert cal.summary["n_periods"] == 4 and "failed_fits" not in rsm
     assert all(v is not None for v in rsm["strength"]["in_sample_per_period"])
     assert not np.array_equal(cal.factors["rsm"], cal.factors["mfm"])
+
+
+@pytest.mark.parametrize("folds", [3, 4, 5, 10])
+def test_shared_inner_folds_keep_each_held_out_fold_out_of_its_choice(folds):
+    from sumo_scaling.calibration.rsm_choice import shared_inner_folds
+
+    groups = shared_inner_folds(folds, RsmOptions())
+    assert len(groups) == 2
+    served = sorted(f for outer, _ in groups for f in outer)
+    assert served == list(range(-1, folds))
+    for outer, train in groups:
+        for f in outer:
+            validation = set(range(folds)) - set(train) - {f}
+            assert f not in train and train and validation, (outer, train)
+    # other inner splits than the default keep each fold's own split
+    alone = shared_inner_folds(5, RsmOptions(inner_folds=3))
+    assert alone == [((f,), ()) for f in range(-1, 5)]
+    assert shared_inner_folds(2, RsmOptions()) == [((-1,), ()), ((0,), ()), ((1,), ())]
+
+
+def test_a_shared_validation_scores_each_fold_without_its_trips(big_grid):
+    from dataclasses import replace
+
+    from sumo_scaling.calibration.evaluation import assign_folds
+    from sumo_scaling.calibration.rsm_choice import SharedValidation
+
+    problems = [_period(big_grid, 150, 0.15, seed)[1] for seed in (41, 42)]
+    labels = [assign_folds(np.zeros(len(p), np.int64), 5, i) for i, p in enumerate(problems)]
+
+    def scores(problems):
+        inner = SharedValidation(problems, labels, (0, 1), RsmOptions(), [(0, 1)])
+        return {f: inner.score(f, 10.0, 120.0, 10.0) for f in (-1, 2, 3, 4)}
+
+    def with_fold_slowed(fold):
+        return [
+            replace(p, duration_s=np.where(la == fold, 3.0 * p.duration_s, p.duration_s))
+            for p, la in zip(problems, labels)
+        ]
+
+    base = scores(problems)
+    slowed = scores(with_fold_slowed(2))
+    assert slowed[2] == base[2]  # fold 2's own choice never sees its trips
+    assert all(slowed[f] > 1.1 * base[f] for f in (-1, 3, 4))  # they validate on them
+    trained = scores(with_fold_slowed(0))  # the inner fits train on folds 0 and 1
+    assert all(trained[f] != base[f] for f in (-1, 2, 3, 4))

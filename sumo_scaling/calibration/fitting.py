@@ -20,7 +20,7 @@ from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
 from .rsm import RsmOptions, RsmProblem
-from .rsm_choice import choose_rsm
+from .rsm_choice import choose_rsm, choose_shared, shared_inner_folds
 from .rsm_window import WindowRsm
 from .solvers import FitError
 
@@ -57,32 +57,70 @@ def fit_rsm_window(
     pairs: Sequence[tuple[int, int]] = (),
 ) -> list[Fit]:
     """RSM of a window of periods with neighbours ``pairs`` (positions in ``problems``): λ, δ
-    and μ chosen on all of their trips (:func:`~.rsm_choice.choose_rsm`), then the periods
-    fitted jointly (:class:`~.rsm_window.WindowRsm`; alone at μ = 0); ``ssm``: each period's SSM
-    fit by Clarabel, RSM's own at λ = 0 with squares, or None."""
-    strength, huber_s, smoothing = choose_rsm(problems, rsm, seed, pairs)
+    and μ chosen on all of their trips (:func:`~.rsm_choice.choose_rsm`), then
+    :func:`rsm_window_fits`."""
+    return rsm_window_fits(problems, choose_rsm(problems, rsm, seed, pairs), rsm.kappa, ssm, pairs)
+
+
+def rsm_window_fits(
+    problems: Sequence[FitProblem],
+    choice: tuple[float, float, float],
+    kappa: float = RsmOptions.kappa,
+    ssm: Sequence[Fit | None] | None = None,
+    pairs: Sequence[tuple[int, int]] = (),
+) -> list[Fit]:
+    """RSM of a window of periods at ``choice`` (λ, δ, μ), fitted jointly
+    (:class:`~.rsm_window.WindowRsm`; alone at μ = 0); ``ssm``: each period's SSM fit by
+    Clarabel, RSM's own at λ = 0 with squares, or None."""
+    strength, huber_s, smoothing = choice
     if strength <= 0 and np.isinf(huber_s) and ssm and all(fit is not None for fit in ssm):
         return [Fit(fit.factor, fit.observed, 0.0, np.inf, 0.0) for fit in ssm]
-    parts = [RsmProblem(*problem.averaged(), problem.edges, rsm.kappa) for problem in problems]
+    parts = [RsmProblem(*problem.averaged(), problem.edges, kappa) for problem in problems]
     return WindowRsm(parts, pairs).fits(strength, huber_s, smoothing)
 
 
 @dataclass(frozen=True)
 class FitJob:
-    """Fits of ``methods`` on the trips ``rows`` of each of ``periods`` in one fold (fold -1: all
-    of the periods' trips): several periods for RSM's window, one for the others; ``nnz``: their
-    routes' nonzeros, for the cost; ``pairs``: neighbouring periods, by position."""
+    """Fits of ``methods`` on each of ``periods`` in each of ``folds`` (fold -1: all of a
+    period's trips; fold f: those of the other folds): several periods for RSM's window, one for
+    the others. ``rows``: each period's trips, ``labels``: their folds; ``nnz``: the nonzeros of
+    the routes fitted, for the cost; ``pairs``: neighbouring periods, by position; ``inner``:
+    the folds RSM's shared inner validation trains on (:func:`~.rsm_choice.shared_inner_folds`;
+    empty: each fold's own inner split)."""
 
     periods: tuple[int, ...]
-    fold: int
+    folds: tuple[int, ...]
     methods: tuple[str, ...]
     solvers: tuple[str, ...]
     rows: tuple[np.ndarray, ...]
+    labels: tuple[np.ndarray, ...]
     nnz: int
     pairs: tuple[tuple[int, int], ...] = ()
+    inner: tuple[int, ...] = ()
 
     def cost(self) -> float:
         return self.nnz * sum(_COST[m] for m in self.methods)
+
+    def training(self, fold: int) -> list[np.ndarray | None]:
+        """Each period's trips to fit in ``fold``, as positions among its rows; None where it
+        has none or, in a fold, no trip to predict."""
+        out: list[np.ndarray | None] = []
+        for labels in self.labels:
+            train = labels != fold
+            out.append(np.flatnonzero(train) if _fits_in(train, fold) else None)
+        return out
+
+    def fits(self) -> Iterator[tuple[int, int, np.ndarray]]:
+        """(period, fold, rows fitted) of each of the job's fits of one method."""
+        for fold in self.folds:
+            for period, rows, train in zip(self.periods, self.rows, self.training(fold)):
+                if train is not None:
+                    yield period, fold, rows[train]
+
+
+def _fits_in(train: np.ndarray, fold: int) -> bool:
+    """A period is fitted in ``fold`` with trips to fit (``train``) and, in a fold, to predict."""
+    return bool(train.any()) and (fold < 0 or not bool(train.all()))
 
 
 @dataclass(frozen=True)
@@ -121,8 +159,8 @@ class FitRunner:
     seed: int = 1
 
     def run(self, task: FitTask, edges: EdgeTerms) -> list[FitResult]:
-        """The job's fits, method by method and period by period; RSM reuses SSM's fits when
-        it chooses λ = 0 with squares.
+        """The job's fits, method by method, fold by fold and period by period; RSM reuses
+        SSM's fits when it chooses λ = 0 with squares.
 
         BLAS runs on one thread: jobs run in parallel, and L-BFGS-B's many small BLAS calls
         are several times slower when their threads contend for the cores (benchmark).
@@ -130,42 +168,82 @@ class FitRunner:
         from threadpoolctl import threadpool_limits
 
         with threadpool_limits(1, user_api="blas"):
-            return self._run(task, edges)
+            return self._run(task.job, task.problems(edges))
 
-    def _run(self, task: FitTask, edges: EdgeTerms) -> list[FitResult]:
-        job, problems = task.job, task.problems(edges)
+    def _run(self, job: FitJob, problems: list[FitProblem]) -> list[FitResult]:
         out: list[FitResult] = []
-        ssm: list[Fit | None] = [None] * len(problems)
+        work = _JobTrips(job, problems, {fold: job.training(fold) for fold in job.folds}, {})
         for method, solver in zip(job.methods, job.solvers):
-            try:
-                if method == "rsm":
-                    fits = fit_rsm_window(problems, self.rsm, self.seed, ssm, job.pairs)
-                else:
-                    fits = [fit_period(method, problem, solver) for problem in problems]
-            except FAILURES as exc:
-                if method == "rsm" and len(problems) > 1:
-                    out += self._rsm_alone(job, problems, ssm)
-                else:
-                    out += [FitResult(method, p, job.fold, None, f"{exc}") for p in job.periods]
+            if method == "rsm":
+                out += self._rsm(work, list(range(len(problems))))
                 continue
-            if method == "ssm":
-                ssm = list(fits)
-            out += [FitResult(method, p, job.fold, fit) for p, fit in zip(job.periods, fits)]
+            for fold, train in work.trainings.items():
+                for i, rows in enumerate(train):
+                    if rows is None:
+                        continue
+                    try:
+                        fit = fit_period(method, problems[i].subset(rows), solver)
+                    except FAILURES as exc:
+                        out.append(FitResult(method, job.periods[i], fold, None, f"{exc}"))
+                        continue
+                    if method == "ssm":
+                        work.ssm[(i, fold)] = fit
+                    out.append(FitResult(method, job.periods[i], fold, fit))
         return out
 
-    def _rsm_alone(
-        self, job: FitJob, problems: list[FitProblem], ssm: list[Fit | None]
-    ) -> list[FitResult]:
-        """RSM of each of a failed window's periods as a window of its own, so that only the
-        periods that fail alone fall back."""
+    def _rsm(self, work: _JobTrips, at: list[int]) -> list[FitResult]:
+        """RSM of the job's periods at positions ``at`` as one window; where it fails, each of
+        them as a window of its own, so that only the periods that fail alone fall back."""
+        try:
+            return self._rsm_window(work, at)
+        except FAILURES as exc:
+            if len(at) > 1:
+                return [r for i in at for r in self._rsm(work, [i])]
+            return [
+                FitResult("rsm", work.job.periods[at[0]], fold, None, f"{exc}")
+                for fold, train in work.trainings.items()
+                if train[at[0]] is not None
+            ]
+
+    def _rsm_window(self, work: _JobTrips, at: list[int]) -> list[FitResult]:
+        """RSM's choices for each of the job's folds (shared, or per fold), then its fits."""
+        job, problems = work.job, work.problems
+        pairs = list(job.pairs) if len(at) == len(problems) else []
+        choices = {}
+        if job.inner:
+            subs, labels = [problems[i] for i in at], [job.labels[i] for i in at]
+            choices = choose_shared(subs, labels, job.inner, job.folds, self.rsm, pairs)
         out = []
-        for p, problem, ssm_fit in zip(job.periods, problems, ssm):
-            try:
-                fit = fit_rsm_window([problem], self.rsm, self.seed, [ssm_fit])[0]
-                out.append(FitResult("rsm", p, job.fold, fit))
-            except FAILURES as exc:
-                out.append(FitResult("rsm", p, job.fold, None, f"{exc}"))
+        for fold, train in work.trainings.items():
+            fitted = [i for i in at if train[i] is not None]
+            if not fitted:
+                continue
+            fold_problems = [problems[i].subset(train[i]) for i in fitted]
+            fold_pairs = among(pairs, [train[i] is not None for i in at])
+            choice = choices.get(fold)
+            if choice is None:
+                choice = choose_rsm(fold_problems, self.rsm, self.seed, fold_pairs)
+            ssm_fits = [work.ssm.get((i, fold)) for i in fitted]
+            fits = rsm_window_fits(fold_problems, choice, self.rsm.kappa, ssm_fits, fold_pairs)
+            out += [FitResult("rsm", job.periods[i], fold, fit) for i, fit in zip(fitted, fits)]
         return out
+
+
+@dataclass(frozen=True)
+class _JobTrips:
+    """A job at work: its periods' trips, each fold's training trips (see
+    :meth:`FitJob.training`) and the SSM fits made so far, by (position, fold)."""
+
+    job: FitJob
+    problems: list[FitProblem]
+    trainings: dict[int, list[np.ndarray | None]]
+    ssm: dict[tuple[int, int], Fit]
+
+
+def among(pairs: Sequence[tuple[int, int]], present: Sequence[bool]) -> list[tuple[int, int]]:
+    """The ``pairs`` of positions both ``present``, numbered among the present ones."""
+    at = np.cumsum(present) - 1
+    return [(int(at[p]), int(at[q])) for p, q in pairs if present[p] and present[q]]
 
 
 @dataclass(frozen=True)
@@ -178,10 +256,9 @@ class Window:
 
     def pairs(self, present: Sequence[bool]) -> list[tuple[int, int]]:
         """Neighbouring positions among the ``present`` ones, numbered among those alone."""
-        at = np.cumsum(present) - 1
         n = len(self.periods)
         ends = [(i, i + 1) for i in range(n - 1)] + ([(n - 1, 0)] if self.cyclic else [])
-        return [(int(at[i]), int(at[j])) for i, j in ends if present[i] and present[j]]
+        return among(ends, present)
 
 
 def rsm_windows(
@@ -224,8 +301,10 @@ def plan_jobs(
     methods: Sequence[str],
     solvers: dict[str, str],
     windows: Sequence[Window] | None = None,
+    rsm: RsmOptions = RsmOptions(),
 ) -> list[FitJob]:
-    """Every (period, fold) job of every method, and RSM's by (window, fold), largest first.
+    """Every (period, fold) job of every method, and RSM's by window and group of folds that
+    share an inner validation (:func:`~.rsm_choice.shared_inner_folds`), largest first.
 
     SSM and RSM of the same trips share a job when SSM uses Clarabel: RSM's fit with λ = 0 is
     then SSM's (the same problem and solver), which dense periods usually choose.
@@ -234,28 +313,39 @@ def plan_jobs(
     if {"ssm", "rsm"} <= set(methods) and solvers["ssm"] == "clarabel":
         groups = [g for g in groups if g[0] not in ("ssm", "rsm")] + [("ssm", "rsm")]
     singles = [Window((p,)) for p in range(len(rows_of_period))]
+    each_fold = [((f,), ()) for f in range(-1, folds)]
     row_nnz = np.diff(problem.routes.indptr)
     jobs = []
     for group in groups:
-        for window in windows if windows is not None and "rsm" in group else singles:
-            for f in range(-1, folds):
-                # the window's periods with trips to fit and, in a fold, trips to predict
-                kept = [
-                    rows if f < 0 else rows[fold_of_trip[rows] != f]
-                    for rows in (rows_of_period[p] for p in window.periods)
-                ]
-                present = [
-                    len(k) > 0 and (f < 0 or len(k) < len(rows_of_period[p]))
-                    for p, k in zip(window.periods, kept)
-                ]
-                if any(present):
-                    periods = tuple(p for p, ok in zip(window.periods, present) if ok)
-                    train = tuple(k for k, ok in zip(kept, present) if ok)
-                    solver = tuple(solvers[m] for m in group)
-                    nnz = int(sum(row_nnz[r].sum() for r in train))
-                    pairs = tuple(window.pairs(present))
-                    jobs.append(FitJob(periods, f, group, solver, train, nnz, pairs))
-    jobs.sort(key=lambda job: (-job.cost(), job.methods, job.periods, job.fold))
+        by_rsm = windows is not None and "rsm" in group
+        fold_groups = shared_inner_folds(folds, rsm) if "rsm" in group else each_fold
+        for window in windows if by_rsm else singles:
+            rows = [rows_of_period[p] for p in window.periods]
+            labels = [fold_of_trip[r] for r in rows]
+            for fold_set, inner in fold_groups:
+                present = [any(_fits_in(la != f, f) for f in fold_set) for la in labels]
+                if not any(present):
+                    continue
+                nnz = sum(
+                    int(row_nnz[r[la != f]].sum())
+                    for r, la, ok in zip(rows, labels, present)
+                    for f in fold_set
+                    if ok
+                )
+                jobs.append(
+                    FitJob(
+                        tuple(p for p, ok in zip(window.periods, present) if ok),
+                        fold_set,
+                        group,
+                        tuple(solvers[m] for m in group),
+                        tuple(r for r, ok in zip(rows, present) if ok),
+                        tuple(la for la, ok in zip(labels, present) if ok),
+                        nnz,
+                        tuple(window.pairs(present)),
+                        inner,
+                    )
+                )
+    jobs.sort(key=lambda job: (-job.cost(), job.methods, job.periods, job.folds))
     return jobs
 
 
@@ -303,4 +393,4 @@ def run_jobs(
 
 
 def _n_fits(job: FitJob) -> int:
-    return len(job.methods) * len(job.periods)
+    return len(job.methods) * sum(1 for _ in job.fits())

@@ -111,7 +111,9 @@ def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> 
     solvers = {m: config.solver(m) for m in config.methods}
     day_s = None if config.pool == "none" else DAY_S
     windows = rsm_windows(begin_s, config.period_min * 60.0, config.rsm.window_periods, day_s)
-    jobs = plan_jobs(problem, rows_of, folds, config.folds, config.methods, solvers, windows)
+    jobs = plan_jobs(
+        problem, rows_of, folds, config.folds, config.methods, solvers, windows, config.rsm
+    )
     runner = FitRunner(config.rsm, config.seed + 1)
     fits, failures = _collect(jobs, runner, problem, config, progress, client)
     read["timings_s"]["fit"] = time.perf_counter() - clock
@@ -267,10 +269,7 @@ def _collect(
     """Every fit by (method, period, fold), in the jobs' order whatever order they finish in;
     a failed fit falls back to MFM on its trips and its solver's message is kept."""
     rows_of = {
-        (m, p, job.fold): rows
-        for job in jobs
-        for m in job.methods
-        for p, rows in zip(job.periods, job.rows)
+        (m, p, fold): rows for job in jobs for p, fold, rows in job.fits() for m in job.methods
     }
     done = {}
     for res in run_jobs(jobs, runner, trips, config.jobs, client, progress):
