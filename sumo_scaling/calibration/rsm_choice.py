@@ -190,9 +190,9 @@ def shared_inner_folds(
     With 3 or more outer folds and the default inner split (2 inner folds, 1 round), the first
     ⌊(k−1)/2⌋ folds train the inner fits of all trips and of every later fold, and the next as
     many those of the first ones: 2 inner trainings per window instead of k + 1. Each outer
-    fold's validation trips are then those of neither it nor the training folds (at k = 5, half
-    of its training trips; 3/5 of all trips). Otherwise each outer fold alone, with ``()``: its
-    own inner split (:class:`InnerValidation`).
+    fold's validation trips are then those of neither it nor the training folds: at k = 5, half
+    of the fold's training trips, and 3/5 of all trips for all trips' choice. Otherwise each
+    outer fold alone, with ``()``: its own inner split (:class:`InnerValidation`).
     """
     if folds < 3 or options.inner_folds != 2 or options.inner_rounds != 1:
         return [((f,), ()) for f in range(-1, folds)]

@@ -6,6 +6,9 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+#: Seconds a step runs before its bar shows.
+DELAY_S = 0.5
+
 
 class _Silent:
     def update(self, n: int = 1) -> None:
@@ -15,13 +18,14 @@ class _Silent:
 @contextmanager
 def progress_bar(enabled: bool, desc: str, unit: str, total: int | None = None) -> Iterator:
     """A tqdm bar (or a silent stand-in) that is cleared when the block ends or raises, so that
-    an error message printed after it stands on a line of its own."""
+    an error message printed after it stands on a line of its own; shown from :data:`DELAY_S`
+    on, so that a step done sooner leaves no line in a log."""
     if not enabled:
         yield _Silent()
         return
     from tqdm import tqdm
 
-    bar = tqdm(total=total, desc=desc, unit=unit, leave=False)
+    bar = tqdm(total=total, desc=desc, unit=unit, leave=False, delay=DELAY_S)
     try:
         yield bar
     finally:
