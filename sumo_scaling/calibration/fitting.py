@@ -21,7 +21,7 @@ from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
 from .rsm import RsmOptions, RsmProblem
 from .rsm_choice import choose_rsm, choose_shared, shared_inner_folds
-from .rsm_window import WindowRsm
+from .rsm_window import WindowRsm, among
 from .solvers import FitError
 
 #: What a solver's failure on a period raises.
@@ -240,12 +240,6 @@ class _JobTrips:
     ssm: dict[tuple[int, int], Fit]
 
 
-def among(pairs: Sequence[tuple[int, int]], present: Sequence[bool]) -> list[tuple[int, int]]:
-    """The ``pairs`` of positions both ``present``, numbered among the present ones."""
-    at = np.cumsum(present) - 1
-    return [(int(at[p]), int(at[q])) for p, q in pairs if present[p] and present[q]]
-
-
 @dataclass(frozen=True)
 class Window:
     """Consecutive periods fitted together by RSM, in time order; ``cyclic``: the last
@@ -393,4 +387,5 @@ def run_jobs(
 
 
 def _n_fits(job: FitJob) -> int:
-    return len(job.methods) * sum(1 for _ in job.fits())
+    trained = sum(t is not None for fold in job.folds for t in job.training(fold))
+    return len(job.methods) * trained

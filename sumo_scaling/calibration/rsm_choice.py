@@ -12,7 +12,7 @@ import numpy as np
 from .evaluation import assign_folds
 from .problem import FitProblem, average_by_key
 from .rsm import RsmOptions, RsmProblem
-from .rsm_window import WindowRsm
+from .rsm_window import WindowRsm, among
 
 #: Duality-gap tolerance of the inner fits that only rank λ: the same λ as at 1e-8 on the dense
 #: periods of a Manhattan weekday, with about a fifth fewer solver iterations.
@@ -33,9 +33,9 @@ class InnerValidation:
         seed: int,
         pairs: Sequence[tuple[int, int]] = (),
     ):
-        kept = [i for i, problem in enumerate(problems) if len(problem) >= 5 * options.inner_folds]
-        at = {i: j for j, i in enumerate(kept)}
-        self.pairs = [(at[p], at[q]) for p, q in pairs if p in at and q in at]
+        enough = [len(problem) >= 5 * options.inner_folds for problem in problems]
+        kept = [i for i, ok in enumerate(enough) if ok]
+        self.pairs = among(pairs, enough)
         self.problems = [problems[i] for i in kept]
         rounds = range(max(1, min(options.inner_rounds, options.inner_folds)))
         folds = [
@@ -217,16 +217,17 @@ class SharedValidation:
         pairs: Sequence[tuple[int, int]] = (),
     ):
         trains = [np.isin(fold, train_folds) for fold in fold_of_trip]
-        kept = [i for i, train in enumerate(trains) if train.sum() >= 5]
-        at = {i: j for j, i in enumerate(kept)}
-        self.pairs = [(at[p], at[q]) for p, q in pairs if p in at and q in at]
+        enough = [train.sum() >= 5 for train in trains]
+        kept = [i for i, ok in enumerate(enough) if ok]
+        self.pairs = among(pairs, enough)
         parts, self._tests = [], []
         for i in kept:
             problem, train = problems[i], trains[i]
-            a, t_s, key = problem.routes, problem.duration_s, problem.od_key
-            a_avg, t_avg = average_by_key(a[train], t_s[train], key[train])
+            a_avg, t_avg = problem.subset(train).averaged()
             parts.append(RsmProblem(a_avg, t_avg, problem.edges, options.kappa))
-            self._tests.append((a[~train], t_s[~train], fold_of_trip[i][~train]))
+            self._tests.append(
+                (problem.routes[~train], problem.duration_s[~train], fold_of_trip[i][~train])
+            )
         self.window = WindowRsm(parts, self.pairs)
         self._free_s = problems[0].edges.free_time_s if problems else np.empty(0)
         self._errors: dict[tuple[float, float, float], list[np.ndarray]] = {}

@@ -15,6 +15,12 @@ from .rsm_huber import HuberQp
 from .solvers import FitError
 
 
+def among(pairs: Sequence[tuple[int, int]], present: Sequence[bool]) -> list[tuple[int, int]]:
+    """The ``pairs`` of positions both ``present``, numbered among the present ones."""
+    at = np.cumsum(present) - 1
+    return [(int(at[p]), int(at[q])) for p, q in pairs if present[p] and present[q]]
+
+
 def smoothing_penalty(
     used: Sequence[np.ndarray], free_time_s: np.ndarray, pairs: Sequence[tuple[int, int]]
 ) -> sp.csr_matrix:
