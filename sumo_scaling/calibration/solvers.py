@@ -25,10 +25,12 @@ DUAL_LP_ABOVE = 1.0
 #: (:func:`_absolute_by_screening`): faster than the whole LP from 800 observations on, slower
 #: up to 600 (README).
 ABS_SCREEN_FROM = 700
-#: Trips per used edge whose residuals keep their absolute value in a screened LP.
-ABS_SCREEN_ROWS_PER_EDGE = 1.0
-#: δ (s) and L-BFGS-B iterations of the Huber fit that guesses a screened LP's signs and bounds.
-ABS_GUESS_HUBER_S = 10.0
+#: Trips per used edge whose residuals keep their absolute value in a screened LP, and δ (s)
+#: and L-BFGS-B iterations of the Huber fit that guesses a screened LP's signs and bounds: with
+#: 1.5 and 3 s against 1.0 and 10 s, a period of 96,000 observations on 7,700 edges solves in
+#: 0.67x the time, one of 53,000 in 0.77x, one of 9,300 in the same (README, benchmarks).
+ABS_SCREEN_ROWS_PER_EDGE = 1.5
+ABS_GUESS_HUBER_S = 3.0
 ABS_GUESS_ITERATIONS = 300
 #: Rounds of a screened LP before the whole LP is solved, and the whole LP's relative duality
 #: gap that certifies a round.
