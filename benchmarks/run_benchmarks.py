@@ -335,7 +335,9 @@ def bench_fit(net, day_file) -> list[dict]:
 def _calibrate_cli(trips: list[str], out: Path, *options: str) -> tuple[float, dict, dict]:
     """``sumo-scaling calibrate`` on Manhattan in a child process: wall seconds, peak memory
     (GiB: ``peak_rss_gib`` of the largest process waited for, ``peak_pss_gib`` of the calibration's
-    process tree, shared pages counted once, sampled every 0.5 s) and the summary."""
+    process tree, shared pages counted once, sampled every 0.5 s or, where a sample takes longer
+    than 10 ms (large processes), 50 times as long as a sample: at most 2 % of a core) and the
+    summary."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     net = build_network(NET_DIR / "manhattan_highways_2019-10-26.osm.gz")
     cmd = [sys.executable, "-m", "sumo_scaling.cli", "calibrate", "--net", str(net), "--trips"]
@@ -345,8 +347,9 @@ def _calibrate_cli(trips: list[str], out: Path, *options: str) -> tuple[float, d
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
         peak_pss_kib = 0
         while proc.poll() is None:
+            clock = time.perf_counter()
             peak_pss_kib = max(peak_pss_kib, _tree_pss_kib(proc.pid))
-            time.sleep(0.5)
+            time.sleep(max(0.5, 50 * (time.perf_counter() - clock)))
         wall = time.perf_counter() - t
         if proc.returncode != 0:
             stderr.seek(0)
