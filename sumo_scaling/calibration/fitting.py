@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.cluster import map_tasks
+from ..core.cluster import map_tasks, worker_threads
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
@@ -354,13 +354,14 @@ def run_jobs(
     """Every fit of ``jobs`` on ``trips``, in the order they finish: as tasks of a Dask
     ``client`` if given (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local
     processes (0: one per core; 1: this process). A job's trips are copied out when it is sent,
-    a few jobs ahead of the workers, so that memory holds the trips about once."""
+    two jobs per worker (thread) ahead, so that memory holds the trips about once."""
     total = sum(_n_fits(job) for job in jobs)
     tasks = (FitTask.of(job, trips) for job in jobs)
     with progress_bar(progress, "fit", " fits", total) as bar:
         if client is not None:
             shared = {"edges": trips.edges}
-            for i, results in map_tasks(client, runner.run, tasks, shared, window=64):
+            window = 2 * worker_threads(client)
+            for i, results in map_tasks(client, runner.run, tasks, shared, window=window):
                 yield from results
                 bar.update(_n_fits(jobs[i]))
             return

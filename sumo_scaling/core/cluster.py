@@ -65,6 +65,11 @@ def connect(address: str) -> Iterator[Any]:
             cluster.close()
 
 
+def worker_threads(client: Any) -> int:
+    """The threads of the cluster's workers, at least 1: how many tasks run at once."""
+    return max(1, sum(client.nthreads().values()))
+
+
 def map_tasks(
     client: Any,
     fn: Callable,
