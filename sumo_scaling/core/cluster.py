@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing as mp
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -20,6 +21,8 @@ from .errors import InputError
 
 #: Seconds to reach a scheduler before giving up.
 CONNECT_TIMEOUT_S = 20
+#: Times an item lost with its worker is sent to the cluster again.
+LOST_ITEM_RESENDS = 3
 
 
 def check_address(address: str) -> str:
@@ -78,33 +81,56 @@ def map_tasks(
     window: int | None = None,
 ) -> Iterator[tuple[int, Any]]:
     """``fn(item, **shared)`` for every item on the cluster, as ``(index, result)`` in the order
-    they finish; ``shared`` is sent to every worker once. With ``window``, at most that many
-    items are out at a time, taken from ``items`` as others finish. A task whose worker dies is
-    rerun by Dask; one that cannot be run ends in InputError."""
+    they finish; ``shared`` is sent to every worker once, each item straight to the worker that
+    runs it (scattered, outside the task graph). With ``window``, at most that many items are
+    out at a time, taken from ``items`` as others finish. A task whose worker dies is rerun by
+    Dask, or sent again where its item died with the worker (up to :data:`LOST_ITEM_RESENDS`
+    times); one that cannot be run ends in InputError."""
     import distributed
 
     # unhashed: a second scatter of the same data must not share the key of a released first one
     sent = {k: client.scatter(v, broadcast=True, hash=False) for k, v in shared.items()}
     source = enumerate(items)
-    index: dict[str, int] = {}
+    out: dict[str, tuple[int, Any, Any, int]] = {}  # task key: index, item, its data, resends
     running = distributed.as_completed()
 
-    def submit(n: int | None) -> None:
-        for i, item in itertools.islice(source, n):
-            future = client.submit(fn, item, pure=False, **sent)
-            index[future.key] = i
-            running.add(future)
+    def send(i: int, item: Any, resends: int = 0) -> None:
+        data = scattered(client, item)
+        future = client.submit(fn, data, pure=False, **sent)
+        out[future.key] = i, item, data, resends
+        running.add(future)
 
-    submit(window)
+    for i, item in itertools.islice(source, window):
+        send(i, item)
     try:
         for future in running:
-            yield index[future.key], future.result()
+            i, item, data, resends = out.pop(future.key)
+            try:
+                result = future.result()
+            except distributed.client.FutureCancelledError:
+                if data.status != "cancelled" or resends >= LOST_ITEM_RESENDS:
+                    raise
+                send(i, item, resends + 1)
+                continue
+            yield i, result
             if window is not None:
-                submit(1)
+                for i, item in itertools.islice(source, 1):
+                    send(i, item)
     except distributed.client.FutureCancelledError as exc:
         raise InputError(f"the Dask cluster cancelled a task: {exc}") from None
     except distributed.scheduler.KilledWorker as exc:
         raise InputError(f"Dask workers died running a task: {exc}") from None
+
+
+def scattered(client: Any, item: Any) -> Any:
+    """``item`` scattered to a worker, tried again on others while workers die under it."""
+    for attempt in range(LOST_ITEM_RESENDS + 1):
+        try:
+            return client.scatter(item, hash=False)
+        except OSError as exc:  # the worker chosen died: its connection closed
+            if attempt == LOST_ITEM_RESENDS:
+                raise InputError(f"cannot send a task to the Dask workers: {exc}") from None
+            time.sleep(1.0)
 
 
 _FORKED: list[Callable] = []  # the functions of running forked_maps, inherited by their workers
