@@ -21,6 +21,10 @@ from .errors import InputError
 
 #: Seconds to reach a scheduler before giving up.
 CONNECT_TIMEOUT_S = 20
+#: The dask setting by which a nanny gives its worker glibc's ``MALLOC_TRIM_THRESHOLD_``, which
+#: local workers go without: it turns off glibc's adaptive mmap threshold, so that every large
+#: numpy temporary is mapped and faulted in anew, and fits ran 1.2-1.3x slower (README).
+GLIBC_TRIM_KEY = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 #: Times an item lost with its worker is sent to the cluster again.
 LOST_ITEM_RESENDS = 3
 
@@ -40,6 +44,7 @@ def check_address(address: str) -> str:
 def connect(address: str) -> Iterator[Any]:
     """A ``distributed.Client`` for ``address``, closed (with its local cluster) afterwards."""
     try:
+        import dask
         import distributed
     except ImportError:
         raise InputError(
@@ -48,12 +53,13 @@ def connect(address: str) -> Iterator[Any]:
     check_address(address)
     cluster, target = None, address
     if address.startswith("local:"):
-        cluster = target = distributed.LocalCluster(
-            n_workers=int(address.removeprefix("local:")),
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=":0",
-        )
+        with dask.config.set({GLIBC_TRIM_KEY: None}):
+            cluster = target = distributed.LocalCluster(
+                n_workers=int(address.removeprefix("local:")),
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",
+            )
     try:
         client = distributed.Client(target, timeout=f"{CONNECT_TIMEOUT_S}s")
     except (OSError, TimeoutError) as exc:
