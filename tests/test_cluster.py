@@ -255,3 +255,33 @@ def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path)
         for p in [*workers.values(), scheduler]:
             p.terminate()
             p.wait(timeout=30)
+
+
+def test_large_items_go_to_the_workers_outside_the_task_graph(scheduler):
+    """Items of 24 MB each (a dense period's trips are hundreds) reach the workers without
+    Dask's warning of a large task graph, which the scheduler would hold; the results come back
+    in full."""
+    import warnings
+
+    from sumo_scaling.core.cluster import connect, map_tasks
+
+    items = [np.full(3_000_000, float(i)) for i in range(3)]
+    with connect(scheduler) as client, warnings.catch_warnings():
+        warnings.simplefilter("error")  # Dask's "Sending large graph of size ..." is a UserWarning
+        results = dict(map_tasks(client, np.sum, items, {"axis": 0}, window=2))
+    assert results == {i: 3_000_000 * i for i in range(3)}
+
+
+def test_local_workers_keep_glibcs_adaptive_malloc():
+    """Dask's nanny gives its workers MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
+    mmap threshold (the fits' numpy temporaries then fault in anew each time); ``local:N``
+    workers go without it, and keep the nanny's other settings."""
+    import os
+
+    from sumo_scaling.core.cluster import connect
+
+    with connect("local:1") as client:
+        trim = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+        omp = client.run(lambda: os.environ.get("OMP_NUM_THREADS"))
+    assert list(trim.values()) == [None]
+    assert list(omp.values()) == ["1"]
