@@ -106,8 +106,11 @@ def map_tasks(
         out[future.key] = i, item, data, resends
         running.add(future)
 
-    for i, item in itertools.islice(source, window):
-        send(i, item)
+    def submit(n: int | None) -> None:
+        for i, item in itertools.islice(source, n):
+            send(i, item)
+
+    submit(window)
     try:
         for future in running:
             i, item, data, resends = out.pop(future.key)
@@ -120,8 +123,7 @@ def map_tasks(
                 continue
             yield i, result
             if window is not None:
-                for i, item in itertools.islice(source, 1):
-                    send(i, item)
+                submit(1)
     except distributed.client.FutureCancelledError as exc:
         raise InputError(f"the Dask cluster cancelled a task: {exc}") from None
     except distributed.scheduler.KilledWorker as exc:
