@@ -268,7 +268,7 @@ def test_large_items_go_to_the_workers_outside_the_task_graph(scheduler):
     items = [np.full(3_000_000, float(i)) for i in range(3)]
     with connect(scheduler) as client, warnings.catch_warnings():
         warnings.simplefilter("error")  # Dask's "Sending large graph of size ..." is a UserWarning
-        results = dict(map_tasks(client, np.sum, items, {"axis": 0}, window=2))
+        results = dict(map_tasks(client, np.sum, items, {"axis": 0}, per_thread=1))
     assert results == {i: 3_000_000 * i for i in range(3)}
 
 
@@ -285,3 +285,71 @@ def test_local_workers_keep_glibcs_adaptive_malloc():
         omp = client.run(lambda: os.environ.get("OMP_NUM_THREADS"))
     assert list(trim.values()) == [None]
     assert list(omp.values()) == ["1"]
+
+
+def _scheduler_alone() -> tuple[str, subprocess.Popen]:
+    """A ``dask scheduler`` on 127.0.0.1 without workers: its address and process."""
+    if DASK is None:
+        pytest.skip("the dask command is not installed")
+    port = _free_port()
+    proc = subprocess.Popen(
+        [DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    return f"tcp://127.0.0.1:{port}", proc
+
+
+def _worker(address: str, name: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [DASK, "worker", address, "--nthreads", "1", "--name", name, "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+def test_a_scheduler_without_workers_is_one_line_naming_it(monkeypatch):
+    from sumo_scaling.core import cluster
+    from sumo_scaling.core.errors import InputError
+
+    address, proc = _scheduler_alone()
+    monkeypatch.setattr(cluster, "WORKERS_TIMEOUT_S", 3)
+    try:
+        with pytest.raises(InputError) as caught, cluster.connect(address):
+            pass
+        assert str(caught.value) == (
+            f"the Dask scheduler at {address} has no workers after 3 s:"
+            f" start them with 'dask worker {address}'"
+        )
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_workers_that_join_later_get_work():
+    """Items are counted against the workers of the moment: once a second worker joins, two
+    items run at a time."""
+    from sumo_scaling.core.cluster import connect, map_tasks
+
+    def busy(item: int) -> tuple[str, float, float]:
+        start = time.monotonic()
+        time.sleep(0.5)
+        return distributed.get_worker().name, start, time.monotonic()
+
+    address, scheduler = _scheduler_alone()
+    procs = [scheduler, _worker(address, "w0")]
+    runs = []
+    try:
+        with connect(address) as client:
+            for i, run in map_tasks(client, busy, range(8), {}, per_thread=1):
+                runs.append(run)
+                if i == 0:  # one worker so far, so one item at a time
+                    procs.append(_worker(address, "w1"))
+                    client.wait_for_workers(2, timeout=60)
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+            p.wait(timeout=30)
+    assert {name for name, _, _ in runs} == {"w0", "w1"}
+    later = sorted(runs[1:], key=lambda run: run[1])
+    assert any(b[1] < a[2] for a, b in zip(later, later[1:])), "never two items at a time"

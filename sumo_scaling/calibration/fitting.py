@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.cluster import map_tasks, worker_threads
+from ..core.cluster import map_tasks
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
@@ -360,8 +360,7 @@ def run_jobs(
     with progress_bar(progress, "fit", " fits", total) as bar:
         if client is not None:
             shared = {"edges": trips.edges}
-            window = 2 * worker_threads(client)
-            for i, results in map_tasks(client, runner.run, tasks, shared, window=window):
+            for i, results in map_tasks(client, runner.run, tasks, shared, per_thread=2):
                 yield from results
                 bar.update(_n_fits(jobs[i]))
             return

@@ -21,6 +21,8 @@ from .errors import InputError
 
 #: Seconds to reach a scheduler before giving up.
 CONNECT_TIMEOUT_S = 20
+#: Seconds a running scheduler may take to have its first worker.
+WORKERS_TIMEOUT_S = 60
 #: The dask setting by which a nanny gives its worker glibc's ``MALLOC_TRIM_THRESHOLD_``, which
 #: local workers go without: it turns off glibc's adaptive mmap threshold, so that every large
 #: numpy temporary is mapped and faulted in anew, and fits ran 1.2-1.3x slower (README).
@@ -66,12 +68,27 @@ def connect(address: str) -> Iterator[Any]:
         if cluster is not None:
             cluster.close()
         raise InputError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    if cluster is None:
+        _wait_for_a_worker(client, address)
     try:
         yield client
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _wait_for_a_worker(client: Any, address: str) -> None:
+    """Return once the scheduler has a worker; InputError (client closed) if none comes within
+    :data:`WORKERS_TIMEOUT_S`."""
+    try:
+        client.wait_for_workers(1, timeout=WORKERS_TIMEOUT_S)
+    except TimeoutError:
+        client.close()
+        raise InputError(
+            f"the Dask scheduler at {address} has no workers after {WORKERS_TIMEOUT_S} s:"
+            f" start them with 'dask worker {address}'"
+        ) from None
 
 
 def worker_threads(client: Any) -> int:
@@ -84,14 +101,15 @@ def map_tasks(
     fn: Callable,
     items: Iterable,
     shared: dict[str, Any],
-    window: int | None = None,
+    per_thread: int | None = None,
 ) -> Iterator[tuple[int, Any]]:
     """``fn(item, **shared)`` for every item on the cluster, as ``(index, result)`` in the order
     they finish; ``shared`` is sent to every worker once, each item straight to the worker that
-    runs it (scattered, outside the task graph). With ``window``, at most that many items are
-    out at a time, taken from ``items`` as others finish. A task whose worker dies is rerun by
-    Dask, or sent again where its item died with the worker (up to :data:`LOST_ITEM_RESENDS`
-    times); one that cannot be run ends in InputError."""
+    runs it (scattered, outside the task graph). With ``per_thread``, at most that many items
+    per worker thread are out at a time, taken from ``items`` as others finish, the threads
+    counted anew each time (workers that join later get work). A task whose worker dies is
+    rerun by Dask, or sent again where its item died with the worker (up to
+    :data:`LOST_ITEM_RESENDS` times); one that cannot be run ends in InputError."""
     import distributed
 
     # unhashed: a second scatter of the same data must not share the key of a released first one
@@ -106,11 +124,12 @@ def map_tasks(
         out[future.key] = i, item, data, resends
         running.add(future)
 
-    def submit(n: int | None) -> None:
+    def top_up() -> None:
+        n = None if per_thread is None else max(0, per_thread * worker_threads(client) - len(out))
         for i, item in itertools.islice(source, n):
             send(i, item)
 
-    submit(window)
+    top_up()
     try:
         for future in running:
             i, item, data, resends = out.pop(future.key)
@@ -122,8 +141,7 @@ def map_tasks(
                 send(i, item, resends + 1)
                 continue
             yield i, result
-            if window is not None:
-                submit(1)
+            top_up()
     except distributed.client.FutureCancelledError as exc:
         raise InputError(f"the Dask cluster cancelled a task: {exc}") from None
     except distributed.scheduler.KilledWorker as exc:

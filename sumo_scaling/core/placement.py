@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
-from .cluster import forked_map, map_tasks, worker_threads
+from .cluster import forked_map, map_tasks
 from .matching import Candidates, EdgeMatcher
 from .network import Network
 from .progress import status
@@ -200,8 +200,7 @@ def place_chunks(
     pieces = _pieces(timed_chunks(chunks, reading), per_chunk)
     if client is not None:
         shared = {"net": net, "options": options, "trip_filter": trip_filter}
-        window = 2 * PIECES * worker_threads(client)
-        done = dict(map_tasks(client, _place_piece, pieces, shared, window=window))
+        done = dict(map_tasks(client, _place_piece, pieces, shared, per_thread=2 * PIECES))
         placed = [done.pop(i) for i in range(len(done))]  # in the pieces' order
     else:
         place = partial(_place_piece, net=net, options=options, trip_filter=trip_filter)
