@@ -353,3 +353,30 @@ def test_workers_that_join_later_get_work():
     assert {name for name, _, _ in runs} == {"w0", "w1"}
     later = sorted(runs[1:], key=lambda run: run[1])
     assert any(b[1] < a[2] for a, b in zip(later, later[1:])), "never two items at a time"
+
+
+def test_an_item_no_worker_takes_is_one_line(monkeypatch):
+    """With its only worker gone, an item is tried again and then ends in one InputError."""
+    from sumo_scaling.core import cluster
+    from sumo_scaling.core.cluster import LOST_ITEM_RESENDS, connect, scattered
+    from sumo_scaling.core.errors import InputError
+
+    address, scheduler = _scheduler_alone()
+    worker = _worker(address, "w0")
+    try:
+        with distributed.Client(address, timeout="60s") as up:
+            up.wait_for_workers(1, timeout=60)
+        monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 2)  # also each scatter's wait
+        with connect(address) as client:
+            worker.terminate()
+            worker.wait(timeout=30)
+            while client.nthreads():
+                time.sleep(0.1)
+            clock = time.monotonic()
+            with pytest.raises(InputError, match="^cannot send a task to the Dask workers: "):
+                scattered(client, np.arange(10))
+            assert time.monotonic() - clock >= LOST_ITEM_RESENDS  # a second between tries
+    finally:
+        for p in (worker, scheduler):
+            p.terminate()
+            p.wait(timeout=30)
