@@ -28,28 +28,33 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _scheduler_alone() -> tuple[str, subprocess.Popen]:
+    """A ``dask scheduler`` on 127.0.0.1 without workers: its address and process."""
+    if DASK is None:
+        pytest.skip("the dask command is not installed")
+    port = _free_port()
+    proc = subprocess.Popen(
+        [DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    return f"tcp://127.0.0.1:{port}", proc
+
+
+def _worker(address: str, name: str, *options: str) -> subprocess.Popen:
+    """A one-thread ``dask worker`` of that name, with more command-line options."""
+    return subprocess.Popen(
+        [DASK, "worker", address, "--nthreads", "1", "--name", name, "--no-dashboard", *options],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
 @pytest.fixture(scope="module")
 def scheduler():
     """``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1."""
-    if DASK is None:
-        pytest.skip("the dask command is not installed")
-    address = f"tcp://127.0.0.1:{_free_port()}"
-    port = address.rsplit(":", 1)[1]
-    procs = [
-        subprocess.Popen(
-            [DASK, "scheduler", "--host", "127.0.0.1", "--port", port, "--no-dashboard"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-    ]
-    for _ in range(2):
-        procs.append(
-            subprocess.Popen(
-                [DASK, "worker", address, "--nthreads", "1", "--no-dashboard"],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-        )
+    address, proc = _scheduler_alone()
+    procs = [proc, _worker(address, "w0"), _worker(address, "w1")]
     try:
         client = distributed.Client(address, timeout="60s")
         client.wait_for_workers(2, timeout=60)
@@ -201,29 +206,8 @@ def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path)
     import signal
     import threading
 
-    address = f"tcp://127.0.0.1:{_free_port()}"
-    port = address.rsplit(":", 1)[1]
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-    scheduler = subprocess.Popen(
-        [DASK, "scheduler", "--host", "127.0.0.1", "--port", port, "--no-dashboard"], **quiet
-    )
-    workers = {
-        name: subprocess.Popen(
-            [
-                DASK,
-                "worker",
-                address,
-                "--nthreads",
-                "1",
-                "--no-nanny",
-                "--name",
-                name,
-                "--no-dashboard",
-            ],
-            **quiet,
-        )
-        for name in ("w0", "w1")
-    }
+    address, scheduler = _scheduler_alone()
+    workers = {name: _worker(address, name, "--no-nanny") for name in ("w0", "w1")}
     watcher = distributed.Client(address, timeout="60s")
     killed: list[str] = []
 
@@ -285,27 +269,6 @@ def test_local_workers_keep_glibcs_adaptive_malloc():
         omp = client.run(lambda: os.environ.get("OMP_NUM_THREADS"))
     assert list(trim.values()) == [None]
     assert list(omp.values()) == ["1"]
-
-
-def _scheduler_alone() -> tuple[str, subprocess.Popen]:
-    """A ``dask scheduler`` on 127.0.0.1 without workers: its address and process."""
-    if DASK is None:
-        pytest.skip("the dask command is not installed")
-    port = _free_port()
-    proc = subprocess.Popen(
-        [DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    return f"tcp://127.0.0.1:{port}", proc
-
-
-def _worker(address: str, name: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [DASK, "worker", address, "--nthreads", "1", "--name", name, "--no-dashboard"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
 
 
 def test_a_scheduler_without_workers_is_one_line_naming_it(monkeypatch):
