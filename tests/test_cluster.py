@@ -256,6 +256,33 @@ def test_large_items_go_to_the_workers_outside_the_task_graph(scheduler):
     assert results == {i: 3_000_000 * i for i in range(3)}
 
 
+def test_loaded_data_is_not_held_once_sent():
+    """With ``load``, each item's data is made right before it is sent and is not held here
+    while its task runs; the results are those of the loaded data."""
+    import gc
+    import weakref
+
+    from sumo_scaling.core.cluster import connect, map_tasks
+
+    class Payload(np.ndarray):
+        pass
+
+    loaded: dict[int, weakref.ref] = {}
+
+    def load(i: int) -> Payload:
+        data = np.full(100_000, float(i)).view(Payload)
+        loaded[i] = weakref.ref(data)
+        return data
+
+    results = {}
+    with connect("local:1") as client:
+        for i, total in map_tasks(client, np.sum, range(4), {}, per_thread=2, load=load):
+            gc.collect()
+            assert loaded[i]() is None, f"item {i}'s data held while its task ran"
+            results[i] = total
+    assert results == {i: 100_000 * i for i in range(4)}
+
+
 def test_local_workers_keep_glibcs_adaptive_malloc():
     """Dask's nanny gives its workers MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
     mmap threshold (the fits' numpy temporaries then fault in anew each time); ``local:N``

@@ -188,3 +188,21 @@ def test_chunks_rebatched_and_stacked_keep_every_row_in_order():
     expected = sp.vstack(mats, format="csr")
     stacked = stacked_rows(mats)
     assert mats == [] and (stacked != expected).nnz == 0 and stacked.shape == (10, 9)
+
+
+def test_forked_as_completed_yields_each_index_as_it_finishes():
+    """The forked processes inherit the function (a closure, which pickle cannot send), and a
+    slow first item comes back after the quick ones that started beside it."""
+    import time
+
+    from sumo_scaling.core.cluster import forked_as_completed
+
+    offset = np.arange(5) * 10
+
+    def slow_first(i: int) -> int:
+        time.sleep(1.0 if i == 0 else 0.05)
+        return int(offset[i]) + i
+
+    done = list(forked_as_completed(slow_first, range(5), workers=2, ahead=2))
+    assert sorted(done) == [(i, 11 * i) for i in range(5)]
+    assert done[-1] == (0, 0)

@@ -3,11 +3,8 @@ process or in worker processes."""
 
 from __future__ import annotations
 
-import itertools
-import multiprocessing as mp
 import os
 from collections.abc import Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -15,7 +12,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.cluster import map_tasks
+from ..core.cluster import forked_as_completed, map_tasks
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
@@ -353,37 +350,26 @@ def run_jobs(
 ) -> Iterator[FitResult]:
     """Every fit of ``jobs`` on ``trips``, in the order they finish: as tasks of a Dask
     ``client`` if given (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local
-    processes (0: one per core; 1: this process). A job's trips are copied out when it is sent,
-    two jobs per worker (thread) ahead, so that memory holds the trips about once."""
+    processes (0: one per core; 1: this process). A job's trips are copied out by the process
+    that fits them, or just before they are sent to a Dask worker, two jobs per worker (thread)
+    ahead, so that memory holds the trips about once."""
     total = sum(_n_fits(job) for job in jobs)
-    tasks = (FitTask.of(job, trips) for job in jobs)
     with progress_bar(progress, "fit", " fits", total) as bar:
         if client is not None:
             shared = {"edges": trips.edges}
-            for i, results in map_tasks(client, runner.run, tasks, shared, per_thread=2):
-                yield from results
-                bar.update(_n_fits(jobs[i]))
-            return
-        n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
-        if n_workers <= 1:
-            for task in tasks:
-                yield from runner.run(task, trips.edges)
-                bar.update(_n_fits(task.job))
-            return
-        run = partial(runner.run, edges=trips.edges)
-        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("fork")) as pool:
-            pending = {}
-            for task in itertools.islice(tasks, 2 * n_workers):
-                pending[pool.submit(run, task)] = task.job
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    job = pending.pop(future)
-                    yield from future.result()
-                    bar.update(_n_fits(job))
-                    following = next(tasks, None)
-                    if following is not None:
-                        pending[pool.submit(run, following)] = following.job
+            load = partial(FitTask.of, trips=trips)
+            done = map_tasks(client, runner.run, jobs, shared, per_thread=2, load=load)
+        else:
+            n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
+            run = partial(_run_job, runner=runner, trips=trips)
+            done = forked_as_completed(run, jobs, n_workers, ahead=2 * n_workers)
+        for i, results in done:
+            yield from results
+            bar.update(_n_fits(jobs[i]))
+
+
+def _run_job(job: FitJob, runner: FitRunner, trips: FitProblem) -> list[FitResult]:
+    return runner.run(FitTask.of(job, trips), trips.edges)
 
 
 def _n_fits(job: FitJob) -> int:

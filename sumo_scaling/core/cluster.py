@@ -13,8 +13,9 @@ import multiprocessing as mp
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
+from functools import partial
 from typing import Any
 
 from .errors import InputError
@@ -102,14 +103,16 @@ def map_tasks(
     items: Iterable,
     shared: dict[str, Any],
     per_thread: int | None = None,
+    load: Callable | None = None,
 ) -> Iterator[tuple[int, Any]]:
-    """``fn(item, **shared)`` for every item on the cluster, as ``(index, result)`` in the order
-    they finish; ``shared`` is sent to every worker once, each item straight to the worker that
-    runs it (scattered, outside the task graph). With ``per_thread``, at most that many items
-    per worker thread are out at a time, taken from ``items`` as others finish, the threads
-    counted anew each time (workers that join later get work). A task whose worker dies is
-    rerun by Dask, or sent again where its item died with the worker (up to
-    :data:`LOST_ITEM_RESENDS` times); one that cannot be run ends in InputError."""
+    """``fn(data, **shared)`` for every item on the cluster, its data the item itself or
+    ``load(item)``, made right before it is sent; as ``(index, result)`` in the order they
+    finish. ``shared`` is sent to every worker once, each item's data straight to the worker
+    that runs it (scattered, outside the task graph), and not held here once sent. With
+    ``per_thread``, at most that many items per worker thread are out at a time, taken from
+    ``items`` as others finish, the threads counted anew each time (workers that join later get
+    work). A task whose worker dies is rerun by Dask, or sent again where its data died with the
+    worker (up to :data:`LOST_ITEM_RESENDS` times); one that cannot be run ends in InputError."""
     import distributed
 
     # unhashed: a second scatter of the same data must not share the key of a released first one
@@ -119,7 +122,7 @@ def map_tasks(
     running = distributed.as_completed()
 
     def send(i: int, item: Any, resends: int = 0) -> None:
-        data = scattered(client, item)
+        data = scattered(client, item if load is None else load(item))
         future = client.submit(fn, data, pure=False, **sent)
         out[future.key] = i, item, data, resends
         running.add(future)
@@ -171,17 +174,42 @@ def forked_map(
     if workers <= 1:
         yield from map(fn, items)
         return
+    with _forked_pool(fn, workers) as submit:
+        out: deque = deque()
+        for item in items:
+            out.append(submit(item))
+            if ahead is not None and len(out) >= ahead:
+                yield out.popleft().result()
+        while out:
+            yield out.popleft().result()
+
+
+def forked_as_completed(
+    fn: Callable, items: Iterable, workers: int, ahead: int
+) -> Iterator[tuple[int, Any]]:
+    """``(index, fn(item))`` for every item, in the order they finish: as :func:`forked_map`,
+    with ``ahead`` items out at a time."""
+    if workers <= 1:
+        yield from enumerate(map(fn, items))
+        return
+    source = enumerate(items)
+    with _forked_pool(fn, workers) as submit:
+        pending = {submit(item): i for i, item in itertools.islice(source, ahead)}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                yield pending.pop(future), future.result()
+                for i, item in itertools.islice(source, 1):
+                    pending[submit(item)] = i
+
+
+@contextmanager
+def _forked_pool(fn: Callable, workers: int) -> Iterator[Callable[[Any], Future]]:
+    """``submit(item)`` of ``fn(item)`` to ``workers`` forked processes."""
     _FORKED.append(fn)
     try:
-        context = mp.get_context("fork")
-        with ProcessPoolExecutor(workers, context) as pool:
-            out: deque = deque()
-            for item in items:
-                out.append(pool.submit(_call_forked, len(_FORKED) - 1, item))
-                if ahead is not None and len(out) >= ahead:
-                    yield out.popleft().result()
-            while out:
-                yield out.popleft().result()
+        with ProcessPoolExecutor(workers, mp.get_context("fork")) as pool:
+            yield partial(pool.submit, _call_forked, len(_FORKED) - 1)
     finally:
         _FORKED.pop()
 
