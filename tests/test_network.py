@@ -70,6 +70,18 @@ def test_loaded_arrays_are_kept_beside_the_network_while_its_bytes_stay(grid_net
     assert load_network(net_file).speed_mps[0] == pytest.approx(speed / 2)
 
 
+def test_a_network_whose_arrays_cannot_be_kept_is_parsed_each_time(grid_net, tmp_path):
+    net_file = tmp_path / "grid.net.xml"
+    net_file.write_bytes(grid_net.read_bytes())
+    parsed = load_network(grid_net)
+    (tmp_path / "grid.net.xml.arrays.npz").mkdir()  # no file can be read or renamed there
+    for _ in range(2):
+        net = load_network(net_file)
+        assert np.array_equal(net.speed_mps, parsed.speed_mps)
+        assert np.array_equal(net.arc_via_time_s, parsed.arc_via_time_s)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.net.xml", "grid.net.xml.arrays.npz"]
+
+
 def test_lonlat_round_trip(midtown_net):
     net = load_network(midtown_net)
     x, y = net.lonlat_to_xy([-73.985, -73.99], [40.748, 40.75])

@@ -268,20 +268,19 @@ def _collect(
 ) -> tuple[dict[tuple[str, int, int], Fit], dict[tuple[str, int, int], str]]:
     """Every fit by (method, period, fold), in the jobs' order whatever order they finish in;
     a failed fit falls back to MFM on its trips and its solver's message is kept."""
-    rows_of = {
-        (m, p, fold): rows for job in jobs for p, fold, rows in job.fits() for m in job.methods
-    }
     done = {}
     for res in run_jobs(jobs, runner, trips, config.jobs, client, progress):
         done[(res.method, res.period, res.fold)] = res
     fits, failures = {}, {}
-    for key, rows in rows_of.items():
-        res = done[key]
-        if res.fit is None:
-            failures[key] = res.error
-            fits[key] = fit_period("mfm", trips.subset(rows))
-        else:
-            fits[key] = res.fit
+    for job in jobs:
+        for p, fold, rows in job.fits():
+            for m in job.methods:
+                res = done[(m, p, fold)]
+                if res.fit is None:
+                    failures[(m, p, fold)] = res.error
+                    fits[(m, p, fold)] = fit_period("mfm", trips.subset(rows))
+                else:
+                    fits[(m, p, fold)] = res.fit
     return fits, failures
 
 
