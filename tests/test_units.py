@@ -206,3 +206,35 @@ def test_forked_as_completed_yields_each_index_as_it_finishes():
     done = list(forked_as_completed(slow_first, range(5), workers=2, ahead=2))
     assert sorted(done) == [(i, 11 * i) for i in range(5)]
     assert done[-1] == (0, 0)
+
+
+def test_trim_heap_hands_a_threads_freed_arrays_back():
+    import platform
+    import subprocess
+    import sys
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("malloc_trim is glibc's")
+    code = """
+import re, threading
+from pathlib import Path
+import numpy as np
+from sumo_scaling.core.heap import trim_heap
+
+def rss_mib():
+    return int(re.search(r"VmRSS:\\s+(\\d+)", Path("/proc/self/status").read_text())[1]) / 1024
+
+np.ones(2 << 17).sum()  # a freed 2 MiB map raises malloc's map threshold above 1 MiB
+kept = []
+def work():  # 1 MiB arrays in this thread's heap; the last keeps its top from shrinking
+    arrays = [np.ones(1 << 17) for _ in range(300)]
+    kept.append(arrays.pop())
+thread = threading.Thread(target=work)
+thread.start()
+thread.join()
+before = rss_mib()
+trim_heap()
+print(before - rss_mib())
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert float(out.stdout) > 200, "MiB handed back"

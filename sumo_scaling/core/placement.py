@@ -16,6 +16,7 @@ import pandas as pd
 import scipy.sparse as sp
 
 from .cluster import forked_map, map_tasks
+from .heap import trim_heap
 from .matching import Candidates, EdgeMatcher
 from .network import Network
 from .progress import status
@@ -64,19 +65,22 @@ class Placement:
     @classmethod
     def joined(cls, parts: list[Placement]) -> Placement:
         """The placements of consecutive chunks of trips as one. ``parts`` is emptied on the
-        way, column by column, so that memory holds the trips about once."""
+        way, column by column, and the freed heap handed back (:func:`~.heap.trim_heap`), so
+        that memory holds the trips about once."""
         timings = {k: sum(p.timings_s[k] for p in parts) for k in ("match", "route")}
         od_key = np.concatenate([p.od_key for p in parts])
         offset = np.concatenate([p.offset_m for p in parts])
         routes = stacked_rows([p.route_matrix for p in parts])
         frames = [p.trips for p in parts]
         parts.clear()
-        return cls(concat_consuming(frames), routes, od_key, offset, timings)
+        trips = concat_consuming(frames)
+        trim_heap()
+        return cls(trips, routes, od_key, offset, timings)
 
 
 def stacked_rows(matrices: list[sp.csr_matrix]) -> sp.csr_matrix:
     """``sp.vstack`` of CSR matrices with the same columns, each released once copied (the
-    list is emptied)."""
+    list is emptied) and the freed heap then handed back."""
     n_cols = matrices[0].shape[1] if matrices else 0
     n_rows = sum(m.shape[0] for m in matrices)
     nnz = sum(m.nnz for m in matrices)
@@ -92,12 +96,13 @@ def stacked_rows(matrices: list[sp.csr_matrix]) -> sp.csr_matrix:
         indices[pos : pos + m.nnz] = m.indices
         data[pos : pos + m.nnz] = m.data
         row, pos = row + m.shape[0], pos + m.nnz
+    trim_heap()
     return sp.csr_matrix((data, indices, indptr), shape=(n_rows, n_cols))
 
 
 def concat_consuming(frames: list[pd.DataFrame]) -> pd.DataFrame:
     """``pd.concat`` of frames with the same columns, one column at a time, each released from
-    the frames once joined (the list is emptied)."""
+    the frames once joined and the freed heap handed back (the list is emptied)."""
     if not frames:
         return pd.DataFrame()
     columns = {}
@@ -105,6 +110,7 @@ def concat_consuming(frames: list[pd.DataFrame]) -> pd.DataFrame:
         columns[name] = pd.concat([f[name] for f in frames], ignore_index=True)
         for f in frames:
             del f[name]
+        trim_heap()
     frames.clear()
     return pd.DataFrame(columns)
 
@@ -209,10 +215,12 @@ def place_chunks(
         dropped.update(counts)
     if not placed:
         return None
-    starts = np.cumsum([0] + per_chunk)
-    chunks_placed = [
-        _in_row_order([piece for piece, _ in placed[a:b]]) for a, b in zip(starts, starts[1:])
-    ]
+    pieces = [piece for piece, _ in placed]
+    placed.clear()
+    chunks_placed = []
+    for n in per_chunk:  # each chunk's pieces released once joined
+        chunks_placed.append(_in_row_order(pieces[:n]))
+        del pieces[:n]
     joined = Placement.joined(chunks_placed)
     spent = {k: joined.timings_s[k] for k in ("match", "route")}
     wall_s = time.perf_counter() - clock - reading[0]
