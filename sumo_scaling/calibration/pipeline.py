@@ -275,12 +275,13 @@ def _collect(
     for job in jobs:
         for p, fold, rows in job.fits():
             for m in job.methods:
-                res = done[(m, p, fold)]
+                key = (m, p, fold)
+                res = done[key]
                 if res.fit is None:
-                    failures[(m, p, fold)] = res.error
-                    fits[(m, p, fold)] = fit_period("mfm", trips.subset(rows))
+                    failures[key] = res.error
+                    fits[key] = fit_period("mfm", trips.subset(rows))
                 else:
-                    fits[(m, p, fold)] = res.fit
+                    fits[key] = res.fit
     return fits, failures
 
 

@@ -73,9 +73,7 @@ class Placement:
         routes = stacked_rows([p.route_matrix for p in parts])
         frames = [p.trips for p in parts]
         parts.clear()
-        trips = concat_consuming(frames)
-        trim_heap()
-        return cls(trips, routes, od_key, offset, timings)
+        return cls(concat_consuming(frames), routes, od_key, offset, timings)
 
 
 def stacked_rows(matrices: list[sp.csr_matrix]) -> sp.csr_matrix:
@@ -112,7 +110,10 @@ def concat_consuming(frames: list[pd.DataFrame]) -> pd.DataFrame:
             del f[name]
         trim_heap()
     frames.clear()
-    return pd.DataFrame(columns)
+    joined = pd.DataFrame(columns)
+    del columns
+    trim_heap()
+    return joined
 
 
 def place_trips(
