@@ -203,7 +203,8 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
         full = p + sp.triu(p, k=1).T
         exact = solvers.bounds_qp(lo, hi, "test", n_free).solve(p, q)
         screened = solvers.SquaresBoxQp(m, problem.t, lo, hi, "test", n_free).solve(prior_upper)
-        from_bounds = real(p, q, lo, hi, "test", n_free)
+        hessian = solvers.SquaresHessian(m, n_free, prior_upper)
+        from_bounds = real(hessian, q, lo, hi, "test", n_free)
         for z in (screened, from_bounds):
             assert np.all(z[: len(lo)] >= lo) and np.all(z[: len(lo)] <= hi)
             # the QP's objective plus ||t||², the constant it leaves out

@@ -454,6 +454,11 @@ class SquaresBoxQp:
         """z at the prior's Hessian ``prior_upper`` over (x, the others), upper triangle (None:
         no prior), and the residuals r after z without the normal equations; ``tol`` as in
         :class:`ClarabelQp`; ``x0``: a screening's start."""
+        if self.normal and len(self.lo) >= SCREEN_FROM:
+            hessian = SquaresHessian(self.m, self.n_free, prior_upper)
+            q = np.concatenate([-2.0 * (self.m.T @ self.t), np.zeros(self.n_free)])
+            guess = self._guess(prior_upper, x0)
+            return screened_box_qp(hessian, q, self.lo, self.hi, self.what, self.n_free, tol, guess)
         if self._terms is None:
             self._terms = squares_terms(self.m, self.t, self.n_free, self.normal)
         data, q = self._terms
@@ -463,9 +468,6 @@ class SquaresBoxQp:
                 n = len(self.t)
                 prior_upper = sp.block_diag([prior_upper, sp.csc_matrix((n, n))], format="csc")
             p = (prior_upper + data).tocsc()
-        if self.normal and len(self.lo) >= SCREEN_FROM:
-            guess = self._guess(prior_upper, x0)
-            return screened_box_qp(p, q, self.lo, self.hi, self.what, self.n_free, tol, guess)
         if tol not in self._qps:
             self._qps[tol] = (
                 bounds_qp(self.lo, self.hi, self.what, self.n_free, tol)
@@ -548,8 +550,41 @@ class ClarabelQp:
         return np.asarray(sol.x)
 
 
+class SquaresHessian:
+    """The Hessian of ||m x - t||² + ½ zᵀ(prior)z over z = (x, ``n_free`` other variables),
+    2mᵀm beside the prior (given by its upper triangle; None: none): its products and its
+    blocks over some variables, through m, so that mᵀm over every edge is formed only when the
+    whole is asked for (:meth:`upper`)."""
+
+    def __init__(self, m: sp.csr_matrix, n_free: int = 0, prior_upper: sp.spmatrix | None = None):
+        self.m, self.mc, self.k, self.n = m, m.tocsc(), m.shape[1], m.shape[1] + n_free
+        self.prior_upper = None if prior_upper is None else sp.csc_matrix(prior_upper)
+        self.prior = None
+        if self.prior_upper is not None:
+            self.prior = (self.prior_upper + sp.triu(self.prior_upper, k=1).T).tocsr()
+
+    def times(self, z: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.n)
+        out[: self.k] = 2.0 * (self.mc.T @ (self.m @ z[: self.k]))
+        return out if self.prior is None else out + self.prior @ z
+
+    def block_upper(self, at: np.ndarray) -> sp.csc_matrix:
+        """The upper triangle of the Hessian's block over the variables ``at`` (ascending)."""
+        edges = at[at < self.k]
+        columns = self.mc[:, edges]
+        gram = sp.triu(2.0 * (columns.T @ columns), format="csc")
+        others = len(at) - len(edges)
+        block = sp.block_diag([gram, sp.csc_matrix((others, others))], format="csc")
+        if self.prior_upper is None:
+            return block
+        return (block + self.prior_upper[at][:, at]).tocsc()
+
+    def upper(self) -> sp.csc_matrix:
+        return self.block_upper(np.arange(self.n))
+
+
 def screened_box_qp(
-    p_upper: sp.csc_matrix,
+    hessian: SquaresHessian,
     q: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
@@ -558,24 +593,23 @@ def screened_box_qp(
     tol: float | None = None,
     guess: np.ndarray | None = None,
 ) -> np.ndarray:
-    """min ½ zᵀpz + qᵀz over z = (x, ``n_free`` unbounded variables), lo <= x <= hi, with ``p``
-    given by its upper triangle, by screening.
+    """min ½ zᵀpz + qᵀz over z = (x, ``n_free`` unbounded variables), lo <= x <= hi, with p
+    the ``hessian``, by screening.
 
     A point near the optimum (``guess``, else the lower bounds) says which bounds hold there;
-    Clarabel solves the QP over the other variables with those fixed; a fixed variable whose
-    gradient pulls it inside the box (the optimality conditions fail) is freed, and the reduced
-    QP solved again, until none does: the result is the whole QP's optimum, at a fraction of
-    the cost when most variables end at a bound. After :data:`SCREEN_ROUNDS` rounds the QP is
-    solved whole.
+    Clarabel solves the QP over the other variables with those fixed (on p's block over them
+    alone); a fixed variable whose gradient pulls it inside the box (the optimality conditions
+    fail) is freed, and the reduced QP solved again, until none does: the result is the whole
+    QP's optimum, at a fraction of the cost when most variables end at a bound. After
+    :data:`SCREEN_ROUNDS` rounds the QP is solved whole.
     """
     k = len(lo)
-    p = (p_upper + sp.triu(p_upper, k=1, format="csc").T).tocsr()
     low = np.concatenate([lo, np.full(n_free, -np.inf)])
     high = np.concatenate([hi, np.full(n_free, np.inf)])
     if guess is None:
         guess = np.concatenate([lo, np.zeros(n_free)])
     guess = np.clip(guess, low, high)
-    grad = p @ guess + q
+    grad = hessian.times(guess) + q
     at_lo = np.zeros(k + n_free, bool)
     at_hi = np.zeros(k + n_free, bool)
     at_lo[:k] = (guess[:k] <= lo) & (grad[:k] > 0)
@@ -587,9 +621,9 @@ def screened_box_qp(
         free = np.flatnonzero(~fixed)
         box = free[free < k]
         if len(free):
-            z[free] = _reduced_qp(p, p_upper, q, z, free, fixed, lo[box], hi[box], what, tol)
+            z[free] = _reduced_qp(hessian, q, z, free, lo[box], hi[box], what, tol)
         z[box] = np.clip(z[box], lo[box], hi[box])
-        grad = p @ z + q
+        grad = hessian.times(z) + q
         pulled_in = (at_lo & (grad < -slack)) | (at_hi & (grad > slack))
         if not pulled_in.any():
             return z
@@ -599,15 +633,16 @@ def screened_box_qp(
         at_lo = (at_lo & ~pulled_in) | (~fixed & near & (grad > slack))
         near[:k] = z[:k] >= hi - 1e-6 * np.maximum(1.0, hi)
         at_hi = (at_hi & ~pulled_in) | (~fixed & near & (grad < -slack))
-    return bounds_qp(lo, hi, what, n_free, tol).solve(p_upper, q)
+    return bounds_qp(lo, hi, what, n_free, tol).solve(hessian.upper(), q)
 
 
-def _reduced_qp(p, p_upper, q, z, free, fixed, lo, hi, what, tol) -> np.ndarray:
-    """The QP over the ``free`` variables (bounded ones first) with the others at ``z``."""
+def _reduced_qp(hessian: SquaresHessian, q, z, free, lo, hi, what, tol) -> np.ndarray:
+    """The QP over the ``free`` variables (bounded ones first) with the others at ``z`` (zero
+    on the free ones)."""
     n_box = len(lo)
-    p_ff = p_upper[free][:, free]
-    q_f = q[free] + p[free][:, np.flatnonzero(fixed)] @ z[fixed]
-    return bounds_qp(lo, hi, what, len(free) - n_box, tol).solve(p_ff.tocsc(), q_f)
+    q_f = q[free] + hessian.times(z)[free]
+    p_ff = hessian.block_upper(free)
+    return bounds_qp(lo, hi, what, len(free) - n_box, tol).solve(p_ff, q_f)
 
 
 def box_start(lo: np.ndarray, hi: np.ndarray, n_free: int, x0: np.ndarray | None) -> np.ndarray:
