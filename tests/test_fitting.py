@@ -177,7 +177,8 @@ def test_normal_equations_reach_the_residual_forms_optimum(midtown_net, root, mo
 def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch, guess_iterations):
     """On the real June burst: SSM's and RSM's QPs on the normal equations solved by screening,
     from a poor and from a good guess of the active bounds and from the bounds alone, reach the
-    whole QP's objective."""
+    whole QP's objective; the Hessian the screening forms through the routes has the whole
+    QP's products and upper triangle."""
     from sumo_scaling.calibration import rsm, solvers
 
     net = load_network(midtown_net)
@@ -204,6 +205,9 @@ def test_screening_reaches_the_whole_qps_optimum(midtown_net, root, monkeypatch,
         exact = solvers.bounds_qp(lo, hi, "test", n_free).solve(p, q)
         screened = solvers.SquaresBoxQp(m, problem.t, lo, hi, "test", n_free).solve(prior_upper)
         hessian = solvers.SquaresHessian(m, n_free, prior_upper)
+        probe = np.random.default_rng(0).random(full.shape[0])
+        np.testing.assert_allclose(hessian.times(probe), full @ probe, rtol=1e-9)
+        np.testing.assert_allclose(hessian.upper().toarray(), p.toarray(), rtol=1e-9, atol=1e-9)
         from_bounds = real(hessian, q, lo, hi, "test", n_free)
         for z in (screened, from_bounds):
             assert np.all(z[: len(lo)] >= lo) and np.all(z[: len(lo)] <= hi)
