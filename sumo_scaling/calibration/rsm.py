@@ -18,6 +18,7 @@ from .solvers import (
     SquaresBoxQp,
     clarabel_bounded_lsq,
     first_order_box_lsq,
+    symmetric,
     use_first_order,
 )
 
@@ -170,8 +171,7 @@ class RsmProblem:
     def _symmetric_penalty(self) -> sp.csr_matrix:
         """:meth:`_penalty` whole, built once."""
         if self._penalty_whole is None:
-            upper = self._penalty()
-            self._penalty_whole = (upper + sp.triu(upper, k=1).T).tocsr()
+            self._penalty_whole = symmetric(self._penalty())
         return self._penalty_whole
 
 

@@ -410,10 +410,15 @@ def bounds_qp(
     return ClarabelQp(a, np.concatenate([-lo, hi]), 0, 2 * k, what, tol)
 
 
-def normal_equations(m: sp.csr_matrix, t: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
-    """||m x - t||² = xᵀ(mᵀm)x - 2(mᵀt)ᵀx + tᵀt: the Hessian 2mᵀm (upper triangle) and the
-    linear term -2mᵀt of its QP."""
-    return sp.triu(2.0 * (m.T @ m), format="csc"), -2.0 * (m.T @ t)
+def symmetric(upper: sp.spmatrix) -> sp.csr_matrix:
+    """The whole symmetric matrix of which ``upper`` is the upper triangle."""
+    return (upper + sp.triu(upper, k=1).T).tocsr()
+
+
+def squares_linear_term(m: sp.csr_matrix, t: np.ndarray, n_free: int = 0) -> np.ndarray:
+    """||m x - t||² = xᵀ(mᵀm)x - 2(mᵀt)ᵀx + tᵀt: the linear term -2mᵀt of its QP over
+    z = (x, ``n_free`` other variables), zero on the others."""
+    return np.concatenate([-2.0 * (m.T @ t), np.zeros(n_free)])
 
 
 def squares_terms(
@@ -424,11 +429,10 @@ def squares_terms(
     z = (x, the others, r = m x - t), with q None (zero)."""
     n, k = m.shape
     if normal:
-        p_x, q_x = normal_equations(m, t)
-        if not n_free:
-            return p_x, q_x
-        data = sp.block_diag([p_x, sp.csc_matrix((n_free, n_free))], format="csc")
-        return data, np.concatenate([q_x, np.zeros(n_free)])
+        data = sp.triu(2.0 * (m.T @ m), format="csc")  # the Hessian 2mᵀm
+        if n_free:
+            data = sp.block_diag([data, sp.csc_matrix((n_free, n_free))], format="csc")
+        return data, squares_linear_term(m, t, n_free)
     z = k + n_free
     return sp.block_diag([sp.csc_matrix((z, z)), 2.0 * sp.identity(n)], format="csc"), None
 
@@ -456,8 +460,8 @@ class SquaresBoxQp:
         :class:`ClarabelQp`; ``x0``: a screening's start."""
         if self.normal and len(self.lo) >= SCREEN_FROM:
             hessian = SquaresHessian(self.m, self.n_free, prior_upper)
-            q = np.concatenate([-2.0 * (self.m.T @ self.t), np.zeros(self.n_free)])
-            guess = self._guess(prior_upper, x0)
+            q = squares_linear_term(self.m, self.t, self.n_free)
+            guess = self._guess(hessian.prior, x0)
             return screened_box_qp(hessian, q, self.lo, self.hi, self.what, self.n_free, tol, guess)
         if self._terms is None:
             self._terms = squares_terms(self.m, self.t, self.n_free, self.normal)
@@ -476,14 +480,12 @@ class SquaresBoxQp:
             )
         return self._qps[tol].solve(p, q)
 
-    def _guess(self, prior_upper: sp.csc_matrix | None, x0: np.ndarray | None) -> np.ndarray:
+    def _guess(self, prior: sp.csr_matrix | None, x0: np.ndarray | None) -> np.ndarray:
         """z after :data:`SCREEN_GUESS_ITERATIONS` L-BFGS-B iterations on Jacobi-scaled
-        variables (:meth:`BoxLeastSquares.lbfgsb`) from ``x0``, else the lower bounds; the start
-        itself when the prior leaves the other variables not strictly convex."""
+        variables (:meth:`BoxLeastSquares.lbfgsb`) from ``x0``, else the lower bounds, with the
+        whole ``prior``; the start itself when the prior leaves the other variables not strictly
+        convex."""
         start = box_start(self.lo, self.hi, self.n_free, x0)
-        prior = None
-        if prior_upper is not None:
-            prior = (prior_upper + sp.triu(prior_upper, k=1).T).tocsr()
         try:
             problem = BoxLeastSquares(self.m, self.t, self.lo, self.hi, prior, self.n_free)
         except (np.linalg.LinAlgError, ValueError):
@@ -559,9 +561,7 @@ class SquaresHessian:
     def __init__(self, m: sp.csr_matrix, n_free: int = 0, prior_upper: sp.spmatrix | None = None):
         self.m, self.mc, self.k, self.n = m, m.tocsc(), m.shape[1], m.shape[1] + n_free
         self.prior_upper = None if prior_upper is None else sp.csc_matrix(prior_upper)
-        self.prior = None
-        if self.prior_upper is not None:
-            self.prior = (self.prior_upper + sp.triu(self.prior_upper, k=1).T).tocsr()
+        self.prior = None if self.prior_upper is None else symmetric(self.prior_upper)
 
     def times(self, z: np.ndarray) -> np.ndarray:
         out = np.zeros(self.n)
