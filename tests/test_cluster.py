@@ -241,6 +241,75 @@ def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path)
             p.wait(timeout=30)
 
 
+def test_a_task_cancelled_while_its_data_lives_is_sent_again(scheduler):
+    """The scheduler cancels a task whose data died with its worker, often before the client
+    hears that the data is lost: a task cancelled while its data is still held is sent again,
+    and every result comes back."""
+    import threading
+
+    from sumo_scaling.core.cluster import connect, map_tasks
+
+    def slow_sum(data: np.ndarray) -> float:
+        time.sleep(0.3)
+        return float(data.sum())
+
+    watcher = distributed.Client(scheduler, timeout="60s")
+    cancelled: list[str] = []
+
+    def cancel_a_running_task() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not cancelled:
+            for keys in watcher.processing().values():
+                for key in keys:
+                    if str(key).startswith("slow_sum"):
+                        watcher.cancel([distributed.Future(key, watcher)], force=True)
+                        cancelled.append(key)
+                        return
+            time.sleep(0.01)
+
+    items = [np.full(1000, float(i)) for i in range(6)]
+    thread = threading.Thread(target=cancel_a_running_task)
+    try:
+        thread.start()
+        with connect(scheduler) as client:
+            results = dict(map_tasks(client, slow_sum, items, {}, per_thread=1))
+        thread.join()
+    finally:
+        watcher.close()
+    assert cancelled, "no task was seen running"
+    assert results == {i: 1000.0 * i for i in range(6)}
+
+
+def test_shared_values_lost_with_their_only_worker_are_sent_again():
+    """Dask keeps a shared value on one worker only (its memory manager drops the other
+    copies, or the others joined later): when that worker dies, the value is sent again and
+    every result comes back."""
+    import signal
+
+    from sumo_scaling.core.cluster import connect, map_tasks
+
+    address, scheduler = _scheduler_alone()
+    procs = [scheduler, _worker(address, "w0", "--no-nanny")]
+    results = {}
+    try:
+        with connect(address) as client:
+            items = [np.full(1000, float(i)) for i in range(4)]
+            for i, total in map_tasks(client, np.sum, items, {"axis": 0}, per_thread=1):
+                results[i] = total
+                if i == 0:  # the only worker, holding the shared values, dies between items
+                    procs[1].send_signal(signal.SIGKILL)
+                    procs[1].wait(timeout=30)
+                    while client.nthreads():
+                        time.sleep(0.1)
+                    procs.append(_worker(address, "w1"))
+                    client.wait_for_workers(1, timeout=60)
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+            p.wait(timeout=30)
+    assert results == {i: 1000.0 * i for i in range(4)}
+
+
 def test_large_items_go_to_the_workers_outside_the_task_graph(scheduler):
     """Items of 24 MB each (a dense period's trips are hundreds) reach the workers without
     Dask's warning of a large task graph, which the scheduler would hold; the results come back

@@ -111,12 +111,12 @@ def map_tasks(
     that runs it (scattered, outside the task graph), and not held here once sent. With
     ``per_thread``, at most that many items per worker thread are out at a time, taken from
     ``items`` as others finish, the threads counted anew each time (workers that join later get
-    work). A task whose worker dies is rerun by Dask, or sent again where its data died with the
-    worker (up to :data:`LOST_ITEM_RESENDS` times); one that cannot be run ends in InputError."""
+    work). A task whose worker dies is rerun by Dask; one that the cluster cancels (its data died
+    with the worker) is sent again, up to :data:`LOST_ITEM_RESENDS` times, with the shared values
+    that died too; one that cannot be run ends in InputError."""
     import distributed
 
-    # unhashed: a second scatter of the same data must not share the key of a released first one
-    sent = {k: client.scatter(v, broadcast=True, hash=False) for k, v in shared.items()}
+    sent = {k: scattered(client, v, broadcast=True) for k, v in shared.items()}
     source = enumerate(items)
     out: dict[str, tuple[int, Any, Any, int]] = {}  # task key: index, item, its data, resends
     running = distributed.as_completed()
@@ -139,8 +139,11 @@ def map_tasks(
             try:
                 result = future.result()
             except distributed.client.FutureCancelledError:
-                if data.status != "cancelled" or resends >= LOST_ITEM_RESENDS:
+                # the scheduler cancels a task whose data died with its worker, often before
+                # this client learns that the data is lost
+                if resends >= LOST_ITEM_RESENDS:
                     raise
+                sent.update(_lost_shared_sent_again(client, shared, sent))
                 send(i, item, resends + 1)
                 continue
             yield i, result
@@ -151,11 +154,22 @@ def map_tasks(
         raise InputError(f"Dask workers died running a task: {exc}") from None
 
 
-def scattered(client: Any, item: Any) -> Any:
-    """``item`` scattered to a worker, tried again on others while workers die under it."""
+def _lost_shared_sent_again(client: Any, shared: dict[str, Any], sent: dict[str, Any]) -> dict:
+    """The shared values that no worker holds any more (all their workers died), sent again."""
+    held = client.who_has()  # of all keys: a lost future's own query raises
+    return {
+        k: scattered(client, shared[k], broadcast=True)
+        for k, future in sent.items()
+        if not held.get(future.key)
+    }
+
+
+def scattered(client: Any, item: Any, broadcast: bool = False) -> Any:
+    """``item`` scattered to a worker (or to all), tried again while workers die under it."""
     for attempt in range(LOST_ITEM_RESENDS + 1):
         try:
-            return client.scatter(item, hash=False)
+            # unhashed: a second scatter of the same data must not share a released one's key
+            return client.scatter(item, broadcast=broadcast, hash=False)
         except OSError as exc:  # the worker chosen died: its connection closed
             if attempt == LOST_ITEM_RESENDS:
                 raise InputError(f"cannot send a task to the Dask workers: {exc}") from None
