@@ -50,6 +50,14 @@ def _worker(address: str, name: str, *options: str) -> subprocess.Popen:
     )
 
 
+def _stop(*procs: subprocess.Popen) -> None:
+    """Terminate the processes, the last started first, and wait for each."""
+    for p in procs[::-1]:
+        p.terminate()
+    for p in procs:
+        p.wait(timeout=30)
+
+
 @pytest.fixture(scope="module")
 def scheduler():
     """``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1."""
@@ -61,10 +69,7 @@ def scheduler():
         client.close()
         yield address
     finally:
-        for p in procs[::-1]:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=30)
+        _stop(*procs)
 
 
 @pytest.fixture(scope="module")
@@ -236,9 +241,7 @@ def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path)
             assert (tmp_path / "dask" / name).read_bytes() == local, name
     finally:
         watcher.close()
-        for p in [*workers.values(), scheduler]:
-            p.terminate()
-            p.wait(timeout=30)
+        _stop(scheduler, *workers.values())
 
 
 def test_a_task_cancelled_while_its_data_lives_is_sent_again(scheduler):
@@ -304,9 +307,7 @@ def test_shared_values_lost_with_their_only_worker_are_sent_again():
                     procs.append(_worker(address, "w1"))
                     client.wait_for_workers(1, timeout=60)
     finally:
-        for p in procs[::-1]:
-            p.terminate()
-            p.wait(timeout=30)
+        _stop(*procs)
     assert results == {i: 1000.0 * i for i in range(4)}
 
 
@@ -381,8 +382,7 @@ def test_a_scheduler_without_workers_is_one_line_naming_it(monkeypatch):
             f" start them with 'dask worker {address}'"
         )
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        _stop(proc)
 
 
 def test_workers_that_join_later_get_work():
@@ -406,9 +406,7 @@ def test_workers_that_join_later_get_work():
                     procs.append(_worker(address, "w1"))
                     client.wait_for_workers(2, timeout=60)
     finally:
-        for p in procs[::-1]:
-            p.terminate()
-            p.wait(timeout=30)
+        _stop(*procs)
     assert {name for name, _, _ in runs} == {"w0", "w1"}
     later = sorted(runs[1:], key=lambda run: run[1])
     assert any(b[1] < a[2] for a, b in zip(later, later[1:])), "never two items at a time"
@@ -436,6 +434,4 @@ def test_an_item_no_worker_takes_is_one_line(monkeypatch):
                 scattered(client, np.arange(10))
             assert time.monotonic() - clock >= LOST_ITEM_RESENDS  # a second between tries
     finally:
-        for p in (worker, scheduler):
-            p.terminate()
-            p.wait(timeout=30)
+        _stop(scheduler, worker)
