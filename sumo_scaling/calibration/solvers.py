@@ -809,7 +809,7 @@ class BoxLeastSquares:
     ) -> np.ndarray | None:
         """Up to ``steps`` (:data:`POLISH_STEPS`) Newton steps (by conjugate gradients) over the
         variables not held at a bound, until z is certified; None if a step, halved up to
-        :data:`POLISH_HALVINGS` times, does not lower F."""
+        :data:`POLISH_HALVINGS` times, neither lowers F nor certifies."""
         import scipy.sparse.linalg as spla
 
         k = self.k
@@ -843,7 +843,8 @@ class BoxLeastSquares:
                 trial[moving] += step
                 trial = self.projected(trial)
                 trial_value, trial_fw, trial_grad = self.gap(trial)
-                if trial_value <= value:
+                # near the optimum a certifying step may round F a few ulps up
+                if trial_value <= value or trial_fw <= rel_gap * trial_value:
                     break
                 step = 0.5 * step
             else:
