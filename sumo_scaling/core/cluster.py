@@ -118,13 +118,13 @@ def map_tasks(
 
     sent = {k: scattered(client, v, broadcast=True) for k, v in shared.items()}
     source = enumerate(items)
-    out: dict[str, tuple[int, Any, Any, int]] = {}  # task key: index, item, its data, resends
+    out: dict[str, tuple[int, Any, int]] = {}  # task key: index, item, resends
     running = distributed.as_completed()
 
     def send(i: int, item: Any, resends: int = 0) -> None:
         data = scattered(client, item if load is None else load(item))
         future = client.submit(fn, data, pure=False, **sent)
-        out[future.key] = i, item, data, resends
+        out[future.key] = i, item, resends
         running.add(future)
 
     def top_up() -> None:
@@ -135,7 +135,7 @@ def map_tasks(
     top_up()
     try:
         for future in running:
-            i, item, data, resends = out.pop(future.key)
+            i, item, resends = out.pop(future.key)
             try:
                 result = future.result()
             except distributed.client.FutureCancelledError:
