@@ -4,7 +4,9 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -209,7 +211,6 @@ def test_a_sweep_on_dask_workers_gives_the_local_bytes(midtown_net, root, tmp_pa
 
 def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path):
     import signal
-    import threading
 
     address, scheduler = _scheduler_alone()
     workers = {name: _worker(address, name, "--no-nanny") for name in ("w0", "w1")}
@@ -244,43 +245,67 @@ def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path)
         _stop(scheduler, *workers.values())
 
 
-def test_a_task_cancelled_while_its_data_lives_is_sent_again(scheduler):
-    """The scheduler cancels a task whose data died with its worker, often before the client
-    hears that the data is lost: a task cancelled while its data is still held is sent again,
-    and every result comes back."""
-    import threading
-
-    from sumo_scaling.core.cluster import connect, map_tasks
+def _slow_sum() -> Callable[[np.ndarray], float]:
+    """A task that sums its data in 0.3 s, local so that workers get it by value."""
 
     def slow_sum(data: np.ndarray) -> float:
         time.sleep(0.3)
         return float(data.sum())
 
-    watcher = distributed.Client(scheduler, timeout="60s")
-    cancelled: list[str] = []
+    return slow_sum
 
-    def cancel_a_running_task() -> None:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not cancelled:
-            for keys in watcher.processing().values():
+
+def _cancelling_running_tasks(scheduler: str, times: int, cancelled: list) -> threading.Thread:
+    """A started thread that force-cancels ``times`` running ``slow_sum`` tasks, one after
+    another, from a client of its own, recording their keys in ``cancelled``."""
+
+    def cancel() -> None:
+        with distributed.Client(scheduler, timeout="60s") as watcher:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and len(cancelled) < times:
+                keys = [k for ks in watcher.processing().values() for k in ks]
                 for key in keys:
-                    if str(key).startswith("slow_sum"):
+                    if str(key).startswith("slow_sum") and key not in cancelled:
                         watcher.cancel([distributed.Future(key, watcher)], force=True)
                         cancelled.append(key)
-                        return
-            time.sleep(0.01)
+                        break
+                time.sleep(0.01)
+
+    thread = threading.Thread(target=cancel)
+    thread.start()
+    return thread
+
+
+def test_a_task_cancelled_while_its_data_lives_is_sent_again(scheduler):
+    """The scheduler cancels a task whose data died with its worker, often before the client
+    hears that the data is lost: a task cancelled while its data is still held is sent again,
+    and every result comes back."""
+    from sumo_scaling.core.cluster import connect, map_tasks
 
     items = [np.full(1000, float(i)) for i in range(6)]
-    thread = threading.Thread(target=cancel_a_running_task)
-    try:
-        thread.start()
-        with connect(scheduler) as client:
-            results = dict(map_tasks(client, slow_sum, items, {}, per_thread=1))
-        thread.join()
-    finally:
-        watcher.close()
+    cancelled: list[str] = []
+    thread = _cancelling_running_tasks(scheduler, 1, cancelled)
+    with connect(scheduler) as client:
+        results = dict(map_tasks(client, _slow_sum(), items, {}, per_thread=1))
+    thread.join()
     assert cancelled, "no task was seen running"
     assert results == {i: 1000.0 * i for i in range(6)}
+
+
+def test_a_task_cancelled_again_and_again_is_one_line(scheduler):
+    """A task the cluster cancels more often than it is sent again ends the run with one
+    InputError naming the cancellation."""
+    from sumo_scaling.core.cluster import LOST_ITEM_RESENDS, connect, map_tasks
+    from sumo_scaling.core.errors import InputError
+
+    cancelled: list[str] = []
+    thread = _cancelling_running_tasks(scheduler, LOST_ITEM_RESENDS + 1, cancelled)
+    with connect(scheduler) as client, pytest.raises(InputError) as caught:
+        list(map_tasks(client, _slow_sum(), [np.ones(10)], {}, per_thread=1))
+    thread.join()
+    assert len(cancelled) == LOST_ITEM_RESENDS + 1
+    assert str(caught.value).startswith("the Dask cluster cancelled a task: ")
+    assert "\n" not in str(caught.value)
 
 
 def test_shared_values_lost_with_their_only_worker_are_sent_again():
