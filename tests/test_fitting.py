@@ -351,6 +351,42 @@ def test_newton_polish_holds_variables_a_rounding_off_their_bounds():
     np.testing.assert_allclose(z, exact, atol=1e-6)
 
 
+def test_warm_newton_steps_that_crawl_hand_over_to_lbfgsb():
+    """From a start far off a Huber fit's optimum, the warm Newton steps stop at the first step
+    that leaves more than the allowed share of the gap, and L-BFGS-B goes on from that step's
+    point to Clarabel's optimum."""
+    from sumo_scaling.calibration.rsm_huber import HuberQp
+    from sumo_scaling.calibration.solvers import (
+        WARM_NEWTON_SHRINK,
+        BoxLeastSquares,
+        first_order_box_lsq,
+        huber_loss,
+    )
+
+    rng = np.random.default_rng(1)
+    n, k = 400, 60
+    m = sp.random(n, k, 0.15, "csr", random_state=rng, data_rvs=lambda s: rng.uniform(10, 100, s))
+    lo, hi = np.ones(k), np.full(k, 3.0)
+    t = m @ rng.uniform(1.0, 2.5, k) + 30.0 * rng.standard_t(2, n)
+    huber_s = np.full(n, 60.0)
+    problem = BoxLeastSquares(m, t, lo, hi, None, 0, huber_s)
+    start = rng.uniform(1.0, 3.0, k)
+    one_step, _ = problem.newton_steps(start, 1e-9, 1)
+    stopped, certified = problem.newton_steps(start, 1e-9, 10, WARM_NEWTON_SHRINK)
+    assert not certified
+    np.testing.assert_array_equal(stopped, one_step)
+    assert problem.value_grad(stopped)[0] < problem.value_grad(start)[0]
+    assert not np.array_equal(problem.newton_steps(start, 1e-9, 10)[0], one_step)
+
+    def value(x):
+        return float(huber_loss(m @ x - t, huber_s).sum())
+
+    x = first_order_box_lsq(m, t, lo, hi, None, 0, 1e-9, start, huber_s, close=True)
+    exact = np.clip(HuberQp(m, t, lo, hi, None, 0)._clarabel(60.0, None)[:k], lo, hi)
+    assert x is not None and np.all(x >= lo) and np.all(x <= hi)
+    assert value(x) <= value(exact) * (1 + 1e-8)
+
+
 def _rsm_objective(m, t, penalty, x: np.ndarray, huber_s: float = np.inf) -> float:
     """The trips' loss (squares, or Huber's at δ = ``huber_s``) plus ½ zᵀ penalty z with the cell
     paces at their best for factors x (``penalty`` None: no prior)."""

@@ -82,6 +82,11 @@ BOUND_ROUNDING = 1e-12
 #: Newton steps tried before L-BFGS-B from a close start (a window's joint fit from its periods'
 #: own fits): about twice as fast there (benchmark).
 WARM_NEWTON_STEPS = 10
+#: Share of the last relative gap each of those Newton steps must reach, else L-BFGS-B goes on
+#: from the step's point: far from the optimum, Huber's kinks make the steps crawl (a dense
+#: window's joint fit: 10 steps took the gap from 0.96 to 0.012 of F in 14 s, where L-BFGS-B
+#: reached 1e-4 in 11 s; README).
+WARM_NEWTON_SHRINK = 0.25
 
 
 def huber_loss(r: np.ndarray, huber_s) -> np.ndarray:
@@ -565,7 +570,7 @@ class SquaresHessian:
 
     def times(self, z: np.ndarray) -> np.ndarray:
         out = np.zeros(self.n)
-        out[: self.k] = 2.0 * (self.mc.T @ (self.m @ z[: self.k]))
+        out[: self.k] = 2.0 * (self.m.T @ (self.m @ z[: self.k]))
         return out if self.prior is None else out + self.prior @ z
 
     def block_upper(self, at: np.ndarray) -> sp.csc_matrix:
@@ -671,7 +676,8 @@ def first_order_box_lsq(
     Every :data:`GAP_CHECK_EVERY` iterations the result so far is certified
     (:meth:`BoxLeastSquares.certified`); where L-BFGS-B stops short of ``rel_gap``, a few Newton
     steps follow. With ``close`` (``x0`` near the optimum), up to :data:`WARM_NEWTON_STEPS`
-    Newton steps are tried first. Returns z, or None when no certificate is reached (the caller
+    Newton steps are tried first, while each shrinks the gap enough
+    (:data:`WARM_NEWTON_SHRINK`). Returns z, or None when no certificate is reached (the caller
     then solves exactly).
     """
     try:
@@ -692,9 +698,11 @@ def first_order_box_lsq(
 
     start = box_start(lo, hi, n_free, x0)
     if close and x0 is not None:
-        z = problem.newton_polished(start, rel_gap, WARM_NEWTON_STEPS)
-        if z is not None:
-            return z
+        start, certified = problem.newton_steps(
+            start, rel_gap, WARM_NEWTON_STEPS, WARM_NEWTON_SHRINK
+        )
+        if certified:
+            return start
     z = problem.lbfgsb(start, FIRST_ORDER_ITERATIONS, check)
     return found[0] if found else problem.newton_polished(z, rel_gap)
 
@@ -711,7 +719,7 @@ class BoxLeastSquares:
     def __init__(self, m, t, lo, hi, penalty: sp.csr_matrix | None, n_free: int, huber_s=None):
         import scipy.linalg as sla
 
-        self.m, self.mt, self.t, self.lo, self.hi = m, m.T.tocsr(), t, lo, hi
+        self.m, self.mt, self.t, self.lo, self.hi = m, m.T, t, lo, hi
         self.huber_s, self._outside = huber_s, None
         self.penalty, self.k, self.n = penalty, m.shape[1], m.shape[1] + n_free
         diag = np.zeros(self.n)
@@ -807,23 +815,33 @@ class BoxLeastSquares:
     def newton_polished(
         self, z: np.ndarray, rel_gap: float, steps: int | None = None
     ) -> np.ndarray | None:
-        """Up to ``steps`` (:data:`POLISH_STEPS`) Newton steps (by conjugate gradients) over the
-        variables not held at a bound, until z is certified; None if a step, halved up to
-        :data:`POLISH_HALVINGS` times, neither lowers F nor certifies."""
+        """z after up to ``steps`` (:data:`POLISH_STEPS`) Newton steps (:meth:`newton_steps`)
+        if they certify it, else None."""
+        z, certified = self.newton_steps(z, rel_gap, POLISH_STEPS if steps is None else steps)
+        return z if certified else None
+
+    def newton_steps(
+        self, z: np.ndarray, rel_gap: float, steps: int, shrink: float = np.inf
+    ) -> tuple[np.ndarray, bool]:
+        """Up to ``steps`` Newton steps (by conjugate gradients) over the variables not held at
+        a bound, until z is certified, a step (halved up to :data:`POLISH_HALVINGS` times)
+        neither lowers F nor certifies, or a step leaves more than ``shrink`` of the last
+        relative gap (default: never). Returns the last point reached and whether it is
+        certified."""
         import scipy.sparse.linalg as spla
 
         k = self.k
         z = self.projected(z)
         value, fw, grad = self.gap(z)
-        for _ in range(POLISH_STEPS if steps is None else steps):
+        for _ in range(steps):
             if fw <= rel_gap * value:
-                return z
+                return z, True
             held = np.zeros(self.n, bool)
             at_lo, at_hi = self.at_bounds(z[:k])
             held[:k] = (at_lo & (grad[:k] > 0)) | (at_hi & (grad[:k] < 0))
             moving = np.flatnonzero(~held)
             if not np.any(grad[moving]):
-                return None
+                return z, False
 
             def restricted(v, moving=moving):
                 full = np.zeros(self.n)
@@ -837,7 +855,7 @@ class BoxLeastSquares:
                 rtol = max(min(POLISH_CG_RTOL, fw / value), 1e-12)
                 step, _ = spla.cg(op, -grad[moving], rtol=rtol, maxiter=POLISH_CG_ITERATIONS, M=pre)
             if not np.all(np.isfinite(step)):
-                return None
+                return z, False
             for _ in range(POLISH_HALVINGS + 1):  # a Huber loss's kinks may need a shorter step
                 trial = z.copy()
                 trial[moving] += step
@@ -848,6 +866,9 @@ class BoxLeastSquares:
                     break
                 step = 0.5 * step
             else:
-                return None
+                return z, False
+            crawled = shrink < np.inf and trial_fw * value > shrink * fw * trial_value
             z, value, fw, grad = trial, trial_value, trial_fw, trial_grad
-        return z if fw <= rel_gap * value else None
+            if crawled:
+                break
+        return z, fw <= rel_gap * value
