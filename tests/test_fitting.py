@@ -360,7 +360,6 @@ def test_warm_newton_steps_that_crawl_hand_over_to_lbfgsb():
         WARM_NEWTON_SHRINK,
         BoxLeastSquares,
         first_order_box_lsq,
-        huber_loss,
     )
 
     rng = np.random.default_rng(1)
@@ -378,13 +377,11 @@ def test_warm_newton_steps_that_crawl_hand_over_to_lbfgsb():
     assert problem.value_grad(stopped)[0] < problem.value_grad(start)[0]
     assert not np.array_equal(problem.newton_steps(start, 1e-9, 10)[0], one_step)
 
-    def value(x):
-        return float(huber_loss(m @ x - t, huber_s).sum())
-
     x = first_order_box_lsq(m, t, lo, hi, None, 0, 1e-9, start, huber_s, close=True)
     exact = np.clip(HuberQp(m, t, lo, hi, None, 0)._clarabel(60.0, None)[:k], lo, hi)
     assert x is not None and np.all(x >= lo) and np.all(x <= hi)
-    assert value(x) <= value(exact) * (1 + 1e-8)
+    found, best = (_rsm_objective(m, t, None, v, 60.0) for v in (x, exact))
+    assert found <= best * (1 + 1e-8)
 
 
 def _rsm_objective(m, t, penalty, x: np.ndarray, huber_s: float = np.inf) -> float:
