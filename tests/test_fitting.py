@@ -424,3 +424,29 @@ def test_huber_paths_reach_the_same_objective(midtown_net, root, monkeypatch):
         fast_value = _rsm_objective(problem.m, problem.t, pen, fast, huber_s)
         assert abs(fast_value - exact_value) <= 1e-6 * exact_value
     assert len(calls) == 2 and all(z is not None for z in calls)  # both certified
+
+
+def test_the_plan_fits_every_period_and_fold_once_per_method():
+    from sumo_scaling.calibration.fitting import plan_jobs, rsm_windows
+    from sumo_scaling.calibration.problem import FitProblem
+
+    rng = np.random.default_rng(0)
+    n, periods, folds = 400, 8, 5
+    routes = sp.random(n, 30, density=0.2, format="csr", random_state=0)
+    problem = FitProblem(routes, rng.random(n), np.arange(n), None)
+    period = rng.integers(0, periods, n)
+    fold = rng.integers(0, folds, n)
+    rows_of = [np.flatnonzero(period == p) for p in range(periods)]
+    windows = rsm_windows(np.arange(periods) * 1800.0, 1800.0, 3)
+    methods = ("mfm", "ssm", "asm", "rsm")
+    solvers = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm": "clarabel"}
+    jobs = plan_jobs(problem, rows_of, fold, folds, methods, solvers, windows)
+    for method in methods:
+        mine = [job for job in jobs if method in job.methods]
+        fitted = [(p, f, tuple(r)) for job in mine for p, f, r in job.fits()]
+        expected = [
+            (p, f, tuple(rows_of[p][fold[rows_of[p]] != f]))
+            for p in range(periods)
+            for f in range(-1, folds)
+        ]
+        assert sorted(fitted) == sorted(expected), method
