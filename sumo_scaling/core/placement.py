@@ -166,9 +166,10 @@ def place_trips(
 
 
 #: Trips per chunk when trips are placed as they are read, locally or as Dask tasks: enough that
-#: the router's one Dijkstra search per origin edge and chunk serves many trips (a dense day's
-#: routing took twice as long in chunks of 50,000), few enough to bound the memory of a chunk.
-CHUNK_TRIPS = 200_000
+#: the router's one Dijkstra search per origin edge and chunk serves many trips, few enough to
+#: bound the memory of a chunk. Four weekdays of 300,000 trips were placed in 0.78x the time of
+#: chunks of 200,000, and chunks of 800,000 were no faster, with 0.5 GiB more held (benchmark).
+CHUNK_TRIPS = 400_000
 
 
 def rebatched(chunks: Iterable[pd.DataFrame], size: int) -> Iterator[pd.DataFrame]:
