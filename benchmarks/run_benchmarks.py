@@ -33,7 +33,9 @@ Usage: ``python benchmarks/run_benchmarks.py
 [--sections match,route,fit,fit_periods,dense_period,day,controller,fleet] [--day-folds 0,5]
 [--fleet-window 08:00-09:00] [--fleet-weights WEIGHTS.xml] [--data-dir DIR]``; sections not run
 keep their last result in the JSON file, and fleet rows of another mode, size, window or edge
-times stay too; ``--data-dir`` keeps the synthetic trip files (and calibrations) for reruns.
+times stay too; each section run records beside its commit (``ran_on``) a speed gauge of the
+machine (:class:`SpeedGauge`); ``--data-dir`` keeps the synthetic trip files (and calibrations)
+for reruns.
 """
 
 from __future__ import annotations
@@ -46,11 +48,13 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import scipy.sparse as sp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -140,6 +144,70 @@ def _best_time(fn, *args, repeat_below_s: float = 0.5, **kwargs):
         if best >= repeat_below_s:
             break
     return best, out
+
+
+#: The speed gauge's matrix (trips x edges, nonzeros per trip) and seconds between its samples.
+GAUGE_SHAPE = (100_000, 7_500, 35)
+GAUGE_EVERY_S = 300.0
+
+
+class SpeedGauge:
+    """The machine's speed beside a section's timings, which vary by 2x and more between hours
+    on the same code: milliseconds per pair of products m x and mᵀr, on one thread, of a fixed
+    random matrix shaped like a dense period's routes (the fits spend most of their time in
+    such products), sampled when the section starts, every :data:`GAUGE_EVERY_S` while it runs
+    (beside its work, so under its load) and when it ends."""
+
+    def __init__(self) -> None:
+        n, k, per_row = GAUGE_SHAPE
+        rng = np.random.default_rng(0)
+        cols = np.sort(rng.integers(0, k, (n, per_row)), axis=1).ravel()
+        indptr = np.arange(0, n * per_row + 1, per_row)
+        self.m = sp.csr_matrix((rng.random(n * per_row), cols, indptr), shape=(n, k))
+        self.samples_ms: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._every, daemon=True)
+
+    def sample(self, pairs: int = 20) -> None:
+        x, r = np.ones(self.m.shape[1]), np.ones(self.m.shape[0])
+        with threadpool_limits(1):
+            start = time.perf_counter()
+            for _ in range(pairs):
+                self.m @ x
+                self.m.T @ r
+        self.samples_ms.append(1e3 * (time.perf_counter() - start) / pairs)
+
+    def _every(self) -> None:
+        while not self._stop.wait(GAUGE_EVERY_S):
+            self.sample()
+
+    def __enter__(self) -> SpeedGauge:
+        self.sample()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.sample()
+
+    def summary(self) -> dict:
+        ms = np.array(self.samples_ms)
+        return {
+            "median_ms": round(float(np.median(ms)), 2),
+            "min_ms": round(float(ms.min()), 2),
+            "max_ms": round(float(ms.max()), 2),
+            "samples": len(ms),
+        }
+
+
+def _gauged(result: dict, section: str, bench, *args):
+    """``bench(*args)`` with the speed gauge beside it, recorded in ``result``'s ``ran_on``."""
+    with SpeedGauge() as gauge:
+        out = bench(*args)
+    result["ran_on"][section]["gauge"] = gauge.summary()
+    print(section, "gauge", gauge.summary(), flush=True)
+    return out
 
 
 def _commit() -> str:
@@ -643,10 +711,15 @@ def main() -> None:
     for section in sections:  # which code each section last ran on
         result.setdefault("ran_on", {})[section] = {"commit": _commit(), "date": result["date"]}
     if "controller" in sections:
-        result["controller"] = [bench_controller(net, f) for f in (1.0, 2.0)]
+        result["controller"] = _gauged(
+            result, "controller", lambda: [bench_controller(net, f) for f in (1.0, 2.0)]
+        )
         print("controller", result["controller"], flush=True)
     if "fleet" in sections:
-        rows = bench_fleet(
+        rows = _gauged(
+            result,
+            "fleet",
+            bench_fleet,
             net,
             args.fleet_window,
             tuple(int(v) for v in args.fleet_sizes.split(",")),
@@ -665,19 +738,19 @@ def main() -> None:
         day_file = _day_file(tmp, args.day_trips) if calibration else None
         trips = read_trips(day_file, net, BOUNDARY)[0] if {"match", "route"} & calibration else None
         if "match" in sections:
-            result["match"] = bench_match(net, trips)
+            result["match"] = _gauged(result, "match", bench_match, net, trips)
             print("match", result["match"], flush=True)
         if "route" in sections:
-            result["route"] = bench_route(net_file, net, trips)
+            result["route"] = _gauged(result, "route", bench_route, net_file, net, trips)
             print("route", result["route"], flush=True)
         if "fit" in sections:
-            result["fit"] = bench_fit(net, day_file)
+            result["fit"] = _gauged(result, "fit", bench_fit, net, day_file)
         if "fit_periods" in sections:
-            result["fit_periods"] = bench_fit_periods(net)
+            result["fit_periods"] = _gauged(result, "fit_periods", bench_fit_periods, net)
         if "rsm_choice" in sections:
-            result["rsm_choice"] = bench_rsm_choice(net)
+            result["rsm_choice"] = _gauged(result, "rsm_choice", bench_rsm_choice, net)
         if "dense_period" in sections:
-            result["dense_period"] = bench_dense_period(net, tmp)
+            result["dense_period"] = _gauged(result, "dense_period", bench_dense_period, net, tmp)
         month = (args.month_days, args.month_trips, "weekdays")
         workloads = {
             "paper": (2, args.paper_trips, "none", ""),
@@ -687,13 +760,18 @@ def main() -> None:
         }
         for name, (days, n, pool, *rest) in workloads.items():
             if name in sections:
-                result[name] = bench_workload(tmp, days, n, pool, *rest)
+                result[name] = _gauged(result, name, bench_workload, tmp, days, n, pool, *rest)
         if "replay" in sections:
-            result["replay"] = bench_replay(tmp)
+            result["replay"] = _gauged(result, "replay", bench_replay, tmp)
         if "replay_held_out" in sections:
-            result["replay_held_out"] = bench_replay_held_out(tmp)
+            result["replay_held_out"] = _gauged(
+                result, "replay_held_out", bench_replay_held_out, tmp
+            )
         if "day" in sections:
-            result["day"] = [bench_day(day_file, int(f), tmp) for f in args.day_folds.split(",")]
+            folds = [int(f) for f in args.day_folds.split(",")]
+            result["day"] = _gauged(
+                result, "day", lambda: [bench_day(day_file, f, tmp) for f in folds]
+            )
             for r in result["day"]:
                 print("day", r, flush=True)
     previous.write_text(json.dumps(result, indent=2) + "\n")
@@ -767,6 +845,13 @@ def print_table(result: dict) -> None:
                 f"{w['periods']} periods, {w.get('methods', 'mfm,ssm,asm,rsm')}, "
                 f"{w.get('folds', 5)} folds, {w['cluster']} | {w['wall_s']} s, "
                 f"peak {w['peak_rss_gib']} GiB (tree {w.get('peak_pss_gib')} GiB) |"
+            )
+    for section, ran in result.get("ran_on", {}).items():
+        if "gauge" in ran:
+            g = ran["gauge"]
+            print(
+                f"| speed gauge during {section} ({ran['commit']}, {ran['date']}), ms per product "
+                f"pair, median (min-max) | {g['median_ms']} ({g['min_ms']}-{g['max_ms']}) |"
             )
     for c in result.get("controller", []):
         print(

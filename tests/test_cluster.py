@@ -53,11 +53,16 @@ def _worker(address: str, name: str, *options: str) -> subprocess.Popen:
 
 
 def _stop(*procs: subprocess.Popen) -> None:
-    """Terminate the processes, the last started first, and wait for each."""
+    """Terminate the processes, the last started first, and wait for each; kill any that has
+    not ended 30 s later (a worker's graceful close can take longer on a loaded machine)."""
     for p in procs[::-1]:
         p.terminate()
     for p in procs:
-        p.wait(timeout=30)
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=30)
 
 
 @pytest.fixture(scope="module")
