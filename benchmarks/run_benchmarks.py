@@ -205,8 +205,8 @@ def _gauged(result: dict, section: str, bench, *args):
     """``bench(*args)`` with the speed gauge beside it, recorded in ``result``'s ``ran_on``."""
     with SpeedGauge() as gauge:
         out = bench(*args)
-    result["ran_on"][section]["gauge"] = gauge.summary()
-    print(section, "gauge", gauge.summary(), flush=True)
+    summary = result["ran_on"][section]["gauge"] = gauge.summary()
+    print(section, "gauge", summary, flush=True)
     return out
 
 
