@@ -287,11 +287,13 @@ def _june_burst_busiest_period(midtown_net, root):
     return a, t, EdgeTerms.of(net, 1.609, 1000.0)
 
 
-def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeypatch):
+@pytest.mark.parametrize("factored", [False, True])
+def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeypatch, factored):
     """On the real June burst: RSM's certified first-order solves (those of dense periods), and
     λ = 0 at the inner fits' tolerance, reach the exact solver's objective within their gap
-    (1e-6 relative for RSM's fits); without a certificate, the exact solver's optimum is used."""
-    from sumo_scaling.calibration import solvers
+    (1e-6 relative for RSM's fits), with products through m or through its factors (those of
+    large matrices); without a certificate, the exact solver's optimum is used."""
+    from sumo_scaling.calibration import route_factors, solvers
     from sumo_scaling.calibration.rsm import RsmProblem
     from sumo_scaling.calibration.rsm_choice import INNER_TOL
 
@@ -300,6 +302,16 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
 
     monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", 0.0)  # the path of dense periods
     monkeypatch.setattr(solvers, "FIRST_ORDER_FROM", 0)
+    factorings = []
+    if factored:
+        monkeypatch.setattr(route_factors, "FACTOR_MIN_NNZ", 0)
+        monkeypatch.setattr(route_factors, "MAX_FACTORED_SHARE", 1.0)
+        real_factor = route_factors.factor_routes
+        monkeypatch.setattr(
+            route_factors,
+            "factor_routes",
+            lambda m: factorings.append(f := real_factor(m)) or f,
+        )
     calls = []
     real = solvers.first_order_box_lsq
     monkeypatch.setattr(
@@ -317,6 +329,7 @@ def test_first_order_path_reaches_the_exact_objective(midtown_net, root, monkeyp
         value = objective(problem, strength, fast)
         assert value <= objective(problem, strength, exact) * (1 + gap)
     assert sum(z is not None for z in calls) >= 3  # most solves certified
+    assert bool(factorings) == factored
     # no certificate within the iterations: the exact solver's optimum
     monkeypatch.setattr(solvers, "FIRST_ORDER_ITERATIONS", 1)
     monkeypatch.setattr(solvers, "POLISH_STEPS", 0)

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .route_factors import carry
+
 #: Largest difference, relative to a column's largest entry, between columns taken as
 #: proportional.
 PROPORTIONAL_RTOL = 1e-9
@@ -68,7 +70,7 @@ class EdgeGroups:
             out=np.ones(self.n_groups),
             where=self.scale[self.first] > 0,
         )
-        return (first @ sp.diags(ratio)).tocsr()
+        return carry((first @ sp.diags(ratio)).tocsr(), m, cols=self.first, scale=ratio)
 
     def bounds(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The bounds of w: the scale-weighted means of its edges' bounds."""

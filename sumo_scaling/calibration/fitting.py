@@ -16,6 +16,7 @@ from ..core.cluster import forked_as_completed, map_tasks
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
+from .route_factors import factor_once
 from .rsm import RsmOptions, RsmProblem
 from .rsm_choice import choose_rsm, choose_shared, shared_inner_folds
 from .rsm_window import WindowRsm, among
@@ -168,6 +169,9 @@ class FitRunner:
             return self._run(task.job, task.problems(edges))
 
     def _run(self, job: FitJob, problems: list[FitProblem]) -> list[FitResult]:
+        if "rsm" in job.methods:  # RSM's many fits of each period repay factoring its routes
+            for problem in problems:
+                factor_once(problem.routes)
         out: list[FitResult] = []
         work = _JobTrips(job, problems, {fold: job.training(fold) for fold in job.folds}, {})
         for method, solver in zip(job.methods, job.solvers):

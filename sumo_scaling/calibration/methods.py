@@ -15,6 +15,7 @@ import scipy.sparse as sp
 from ..core.errors import InputError
 from .edge_groups import solve_grouped
 from .problem import EdgeTerms
+from .route_factors import carry
 from .solvers import DEFAULT_SOLVER, SOLVERS, solve_absolute, solve_squares
 
 
@@ -52,7 +53,8 @@ def observed_fit(
 def used_columns(a: sp.csr_matrix, free_time_s: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
     """The edges some route uses, and the routes' free-flow seconds on them."""
     used = np.flatnonzero(a.getnnz(axis=0) > 0)
-    return used, (a[:, used] @ sp.diags(free_time_s[used])).tocsr()
+    m = (a[:, used] @ sp.diags(free_time_s[used])).tocsr()
+    return used, carry(m, a, cols=used, scale=free_time_s[used])
 
 
 def fit_mfm(a: sp.csr_matrix, t_s: np.ndarray, edges: EdgeTerms) -> Fit:

@@ -8,6 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.network import Network
+from .route_factors import carry
 
 
 def upper_bounds(speed_mps: np.ndarray, min_speed_mps: float) -> np.ndarray:
@@ -57,7 +58,8 @@ class FitProblem:
         return len(self.duration_s)
 
     def subset(self, rows: np.ndarray) -> FitProblem:
-        return FitProblem(self.routes[rows], self.duration_s[rows], self.od_key[rows], self.edges)
+        routes = carry(self.routes[rows], self.routes, rows=rows)
+        return FitProblem(routes, self.duration_s[rows], self.od_key[rows], self.edges)
 
     def averaged(self) -> tuple[sp.csr_matrix, np.ndarray]:
         """Routes and durations averaged over the trips of each origin-destination pair."""
@@ -71,4 +73,4 @@ def average_by_key(a: sp.csr_matrix, t_s: np.ndarray, key: np.ndarray):
         return a, t_s
     counts = np.bincount(inv)
     g = sp.csr_matrix((1.0 / counts[inv], (inv, np.arange(len(key)))), shape=(len(uniq), len(key)))
-    return (g @ a).tocsr(), g @ t_s
+    return carry((g @ a).tocsr(), a, left=g), g @ t_s

@@ -10,7 +10,7 @@ from functools import partial
 import numpy as np
 
 from .evaluation import assign_folds
-from .problem import FitProblem, average_by_key
+from .problem import FitProblem
 from .rsm import RsmOptions, RsmProblem
 from .rsm_window import WindowRsm, among
 
@@ -48,9 +48,7 @@ class InnerValidation:
             parts = []
             for problem, fold in zip(self.problems, folds):
                 train = fold != f
-                a_avg, t_avg = average_by_key(
-                    problem.routes[train], problem.duration_s[train], problem.od_key[train]
-                )
+                a_avg, t_avg = problem.subset(train).averaged()
                 parts.append(RsmProblem(a_avg, t_avg, problem.edges, options.kappa))
             self.rounds.append((WindowRsm(parts, self.pairs), [fold == f for fold in folds]))
         self.n = sum(int(validated.sum()) for validated in self.validated)

@@ -10,6 +10,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .methods import Fit
+from .route_factors import carry_blocks
 from .rsm import RsmProblem
 from .rsm_huber import HuberQp
 from .solvers import FitError
@@ -149,7 +150,8 @@ class WindowRsm:
             [part.used for part in parts], parts[0].edges.free_time_s, self.pairs
         )
         coupling = sp.block_diag([smooth, sp.csr_matrix((n_z - x_at[-1],) * 2)], format="csr")
-        m = sp.block_diag([part.m for part in parts], format="csr")
+        blocks = [part.m for part in parts]
+        m = carry_blocks(sp.block_diag(blocks, format="csr"), blocks)
         t = np.concatenate([part.t for part in parts])
         lo = np.concatenate([part.lo for part in parts])
         hi = np.concatenate([part.hi for part in parts])

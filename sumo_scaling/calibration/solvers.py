@@ -8,6 +8,8 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
+from .route_factors import route_products
+
 SOLVERS = {
     "ssm": ("clarabel", "cvxpy", "lsq"),
     "asm": ("highs", "highs-ds", "highs-ipm", "cvxpy"),
@@ -681,7 +683,7 @@ def first_order_box_lsq(
     then solves exactly).
     """
     try:
-        problem = BoxLeastSquares(m, t, lo, hi, penalty, n_free, huber_s)
+        problem = BoxLeastSquares(m, t, lo, hi, penalty, n_free, huber_s, factored=True)
     except (np.linalg.LinAlgError, ValueError):  # unbounded variables not strictly convex
         return None
     scale = problem.scale
@@ -714,12 +716,18 @@ class BoxLeastSquares:
     ρ(r) = r², or Huber's r² within ±δ_c and 2δ_c|r| - δ_c² beyond with ``huber_s`` (δ_c per
     observation, ∞ for squares). ``scale``: the square root of the squares' Hessian diagonal. The
     unbounded variables' block of ``penalty`` must be positive definite (else LinAlgError).
+    Products with m go through m's factors where it carries some, and with ``factored`` (for
+    fits of many iterations, which repay factoring m) where it is large
+    (:func:`~.route_factors.route_products`).
     """
 
-    def __init__(self, m, t, lo, hi, penalty: sp.csr_matrix | None, n_free: int, huber_s=None):
+    def __init__(
+        self, m, t, lo, hi, penalty: sp.csr_matrix | None, n_free: int, huber_s=None, factored=False
+    ):
         import scipy.linalg as sla
 
-        self.m, self.mt, self.t, self.lo, self.hi = m, m.T, t, lo, hi
+        self.m, self.mt = route_products(m, factor=factored)
+        self.t, self.lo, self.hi = t, lo, hi
         self.huber_s, self._outside = huber_s, None
         self.penalty, self.k, self.n = penalty, m.shape[1], m.shape[1] + n_free
         diag = np.zeros(self.n)
