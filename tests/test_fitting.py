@@ -158,19 +158,21 @@ def test_normal_equations_reach_the_residual_forms_optimum(midtown_net, root, mo
     a, t = average_by_key(cal.route_matrix, cal.trips.duration_s.to_numpy(), cal.trips.origin_edge)
     _, m = used_columns(a, edges.free_time_s)
 
-    def solve(ratio: float) -> tuple[float, np.ndarray]:
-        """SSM's objective, and RSM's exact factors at λ = 100 (a strictly convex problem)."""
+    def solve(ratio: float) -> tuple[float, float]:
+        """SSM's objective, and RSM's at its exact factors at λ = 100."""
         monkeypatch.setattr(solvers, "NORMAL_EQUATIONS_ABOVE", ratio)
         monkeypatch.setattr(solvers, "SCREENED_NORMAL_ABOVE", ratio)
         problem = RsmProblem(a, t, edges, kappa=0.1)
         assert solvers.use_normal_equations(problem.m) == (ratio == 0.0)
         x = problem.solve(0.0)
-        return float(np.sum((m @ x - t) ** 2)), problem._solve_exactly(100.0, None)
+        rsm = problem._solve_exactly(100.0, None)
+        penalty = problem._prior_terms(100.0)[0]
+        return float(np.sum((m @ x - t) ** 2)), _rsm_objective(m, t, penalty, rsm)
 
     assert len(t) > 50
     (ssm_exact, rsm_exact), (ssm_normal, rsm_normal) = solve(np.inf), solve(0.0)
     np.testing.assert_allclose(ssm_normal, ssm_exact, rtol=1e-6)
-    np.testing.assert_allclose(rsm_normal, rsm_exact, rtol=1e-3)
+    np.testing.assert_allclose(rsm_normal, rsm_exact, rtol=1e-6)
 
 
 @pytest.mark.parametrize("guess_iterations", [3, 300])

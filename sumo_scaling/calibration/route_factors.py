@@ -4,7 +4,7 @@ Dense periods' routes drive the same runs of edges again and again (an avenue be
 streets, a bridge's ramps). With ``inner``'s rows those runs (and each edge alone) and ``outer``
 saying which runs and which partly driven edges each route covers, ``m = outer @ inner``, and
 the products ``m x`` and ``mᵀ r`` that first-order fits spend their time on cost about the
-nonzeros of both factors: a fifth of m's on a month-density period.
+nonzeros of both factors: a quarter of m's or fewer on a month-density period.
 
 A period's routes are factored once (:func:`factor_once`); the matrices fits derive from them
 (a fold's rows, averages by origin-destination pair, used columns in seconds, edge groups, a
