@@ -45,7 +45,8 @@ def test_factors_give_the_route_matrix_products_with_far_fewer_nonzeros():
     x, r = rng.uniform(1.0, 3.0, m.shape[1]), rng.normal(size=m.shape[0])
     np.testing.assert_allclose(f @ x, m @ x, rtol=1e-12)
     np.testing.assert_allclose(f.T @ r, m.T @ r, rtol=1e-12, atol=1e-12 * np.abs(m.T @ r).max())
-    np.testing.assert_array_equal(f.toarray(), m.toarray())  # whole and partial entries kept
+    whole_and_partial = (f.outer @ f.inner).toarray()
+    np.testing.assert_array_equal(whole_and_partial, m.toarray())  # entries kept exactly
 
 
 def test_small_matrices_and_poor_factors_are_left_as_they_are(monkeypatch):

@@ -35,7 +35,7 @@ MAX_ROUNDS = 24
 #: Factors are used when they hold at most this share of m's nonzeros.
 MAX_FACTORED_SHARE = 0.5
 
-_FACTORS: dict[int, FactoredRoutes] = {}
+_FACTORS: dict[int, FactoredRoutes | None] = {}
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,9 +60,6 @@ class FactoredRoutes:
     def __matmul__(self, x: np.ndarray) -> np.ndarray:
         return self.outer @ (self.inner @ x)
 
-    def toarray(self) -> np.ndarray:
-        return (self.outer @ self.inner).toarray()
-
 
 @dataclass(frozen=True, eq=False)
 class _Transposed:
@@ -85,9 +82,11 @@ def route_products(m: sp.csr_matrix, factor: bool = False):
 
 def factor_once(m: sp.csr_matrix) -> FactoredRoutes | None:
     """m's factors (:func:`factor_routes`, made once for as long as m lives) where m has at
-    least :data:`FACTOR_MIN_NNZ` nonzeros, else None."""
+    least :data:`FACTOR_MIN_NNZ` nonzeros and they hold at most :data:`MAX_FACTORED_SHARE` of
+    them, else None (then nothing derived from m carries factors either)."""
     if id(m) not in _FACTORS and m.nnz >= FACTOR_MIN_NNZ:
-        _attach(m, factor_routes(m))
+        f = factor_routes(m)
+        _attach(m, f if f.nnz <= MAX_FACTORED_SHARE * m.nnz else None)
     return _FACTORS.get(id(m))
 
 
@@ -120,7 +119,7 @@ def carry_blocks(new: sp.csr_matrix, blocks) -> sp.csr_matrix:
     return new
 
 
-def _attach(m: sp.spmatrix, f: FactoredRoutes) -> None:
+def _attach(m: sp.spmatrix, f: FactoredRoutes | None) -> None:
     _FACTORS[id(m)] = f
     weakref.finalize(m, _FACTORS.pop, id(m), None)
 
@@ -155,10 +154,7 @@ def factor_routes(m: sp.csr_matrix) -> FactoredRoutes:
 def _split_whole(m: sp.csr_matrix) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray]:
     """(pattern of m's whole-length entries, m's other entries, each column's largest entry)."""
     n, k = m.shape
-    c = m.tocsc()
-    length = np.zeros(k)
-    has = np.diff(c.indptr) > 0
-    length[has] = np.maximum.reduceat(c.data, c.indptr[:-1][has])
+    length = _major_max(m.tocsc())
     ref = length[m.indices]
     is_whole = np.abs(m.data - ref) <= WHOLE_EDGE_RTOL * ref
     whole_ptr = np.concatenate([[0], np.cumsum(is_whole)])[m.indptr]
@@ -167,6 +163,14 @@ def _split_whole(m: sp.csr_matrix) -> tuple[sp.csr_matrix, sp.csr_matrix, np.nda
         (m.data[~is_whole], m.indices[~is_whole], m.indptr - whole_ptr), shape=(n, k)
     )
     return whole, part, length
+
+
+def _major_max(c: sp.csr_matrix | sp.csc_matrix) -> np.ndarray:
+    """The largest entry of each row of a CSR matrix (column of a CSC one); 0 where empty."""
+    top = np.zeros(len(c.indptr) - 1)
+    has = np.diff(c.indptr) > 0
+    top[has] = np.maximum.reduceat(c.data, c.indptr[:-1][has])
+    return top
 
 
 def _pairs(sample: sp.csr_matrix, min_shared: float, passes: int = 4):
@@ -198,16 +202,11 @@ def _pairs(sample: sp.csr_matrix, min_shared: float, passes: int = 4):
 
 def _row_argmax(c: sp.csr_matrix) -> np.ndarray:
     """Each row's column of its largest entry (the first of ties; -1 for an empty row)."""
-    n = c.shape[0]
-    counts = np.diff(c.indptr)
-    best = np.full(n, -1)
+    best = np.full(c.shape[0], -1)
     if not c.nnz:
         return best
-    has = counts > 0
-    top = np.zeros(n)
-    top[has] = np.maximum.reduceat(c.data, c.indptr[:-1][has])
-    rows = np.repeat(np.arange(n), counts)
-    hits = np.flatnonzero(c.data == top[rows])
+    rows = np.repeat(np.arange(c.shape[0]), np.diff(c.indptr))
+    hits = np.flatnonzero(c.data == _major_max(c)[rows])
     r, first = np.unique(rows[hits], return_index=True)
     best[r] = c.indices[hits[first]]
     return best
