@@ -3,6 +3,7 @@ import json
 import subprocess
 import sys
 
+import libsumo
 import numpy as np
 import pandas as pd
 import pytest
@@ -16,6 +17,7 @@ SUMMARY_KEYS = {
     "dropped",
     "distance_offset",
     "methods",
+    "software",
     "timings_s",
 }
 STAT_KEYS = {"p5_s", "p25_s", "p50_s", "p75_s", "p95_s", "max_s", "exact_share", "n"}
@@ -42,7 +44,18 @@ def _check_outputs(out, methods=("mfm", "ssm", "asm")):
     for name in ("trips.parquet", "error_ranges.png", "distances.png"):
         assert (out / name).is_file()
     assert (out / "distances.png").read_bytes()[:4] == b"\x89PNG"
+    _check_versions(summary["software"])
     return summary
+
+
+def _check_versions(software):
+    """The recorded SUMO versions are those of the netconvert binary and libsumo that ran."""
+    netconvert = subprocess.run(
+        [sumo_binary("netconvert"), "--version"], capture_output=True, text=True
+    ).stdout.splitlines()[0]
+    assert netconvert.endswith(f" {software['eclipse-sumo']}")
+    assert libsumo.getVersion()[1] == f"SUMO {software['libsumo']}"
+    assert all(software[name] for name in ("numpy", "scipy", "cvxpy", "highspy"))
 
 
 @pytest.fixture(scope="module")

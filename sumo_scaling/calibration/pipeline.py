@@ -28,6 +28,7 @@ from ..core.network import Network, load_network
 from ..core.placement import Placement, place_chunks, rebatched, timed_chunks
 from ..core.progress import progress_bar
 from ..core.trips import ReadCounts, iter_trips
+from ..core.versions import package_versions
 from .config import CalibrationConfig, json_number
 from .evaluation import assign_folds, held_out_times, in_sample_times
 from .fitting import FitJob, FitRunner, fit_period, plan_jobs, rsm_windows, run_jobs
@@ -137,6 +138,7 @@ def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> 
         "methods": methods,
         "network": str(Path(net.path).resolve()),
         "config": config.as_dict(),
+        "software": package_versions(),
         "timings_s": read["timings_s"],
     }
     return Calibration(
