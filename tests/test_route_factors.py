@@ -7,6 +7,7 @@ from sumo_scaling.calibration.methods import used_columns
 from sumo_scaling.calibration.problem import EdgeTerms, FitProblem
 from sumo_scaling.calibration.route_factors import (
     FactoredRoutes,
+    carry,
     carry_blocks,
     factor_once,
     factor_routes,
@@ -59,6 +60,14 @@ def test_small_matrices_and_poor_factors_are_left_as_they_are(monkeypatch):
     assert route_products(m)[0] is f  # factored once, kept with m
     scattered = sp.random(2_000, 500, density=0.02, random_state=0, format="csr")
     assert route_products(scattered, factor=True)[0] is scattered  # nothing shared to factor
+    calls = []
+    monkeypatch.setattr(
+        route_factors, "factor_routes", lambda m: calls.append(m) or factor_routes(m)
+    )
+    rows = np.arange(0, 2_000, 2)
+    derived = carry(scattered[rows], scattered, rows=rows)
+    assert route_products(derived, factor=True)[0] is derived
+    assert not calls  # what derives from poorly factored routes is not factored anew
 
 
 def _same_products(m: sp.csr_matrix) -> None:

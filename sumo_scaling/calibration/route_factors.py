@@ -83,7 +83,7 @@ def route_products(m: sp.csr_matrix, factor: bool = False):
 def factor_once(m: sp.csr_matrix) -> FactoredRoutes | None:
     """m's factors (:func:`factor_routes`, made once for as long as m lives) where m has at
     least :data:`FACTOR_MIN_NNZ` nonzeros and they hold at most :data:`MAX_FACTORED_SHARE` of
-    them, else None (then nothing derived from m carries factors either)."""
+    them, else None (then nothing derived from m carries factors or is factored anew)."""
     if id(m) not in _FACTORS and m.nnz >= FACTOR_MIN_NNZ:
         f = factor_routes(m)
         _attach(m, f if f.nnz <= MAX_FACTORED_SHARE * m.nnz else None)
@@ -99,14 +99,19 @@ def carry(
     scale: np.ndarray | None = None,
 ) -> sp.csr_matrix:
     """``new`` (``left @ old[rows][:, cols] @ diag(scale)``, each part optional), with the
-    factors that follow from old's where old has some."""
-    f = _FACTORS.get(id(old))
-    if f is not None:
-        outer = f.outer if rows is None else f.outer[rows]
-        outer = outer if left is None else sp.csr_matrix(left @ outer)
-        inner = f.inner if cols is None else f.inner[:, cols]
-        inner = inner if scale is None else inner @ sp.diags(scale)
-        _attach(new, FactoredRoutes(outer, sp.csr_matrix(inner)))
+    factors that follow from old's where old has some, and marked as not worth factoring where
+    old's were not."""
+    if id(old) not in _FACTORS:
+        return new
+    f = _FACTORS[id(old)]
+    if f is None:
+        _attach(new, None)
+        return new
+    outer = f.outer if rows is None else f.outer[rows]
+    outer = outer if left is None else sp.csr_matrix(left @ outer)
+    inner = f.inner if cols is None else f.inner[:, cols]
+    inner = inner if scale is None else inner @ sp.diags(scale)
+    _attach(new, FactoredRoutes(outer, sp.csr_matrix(inner)))
     return new
 
 
