@@ -19,9 +19,10 @@ from .calibration.outputs import factor_table, write_outputs
 from .calibration.pipeline import Calibration, calibrate
 from .calibration.rsm import RsmOptions
 from .core.errors import InputError
+from .core.layouts import TLC_2016_COLUMNS
 from .core.network import Network, build_network, load_network
 from .core.placement import PlacementOptions
-from .core.trips import TLC_2016_COLUMNS, TripFilter, read_trips
+from .core.trips import TripFilter, read_trips
 from .core.weights import TravelTimes
 from .fleet.fleetpy import export_fleetpy, write_fleetpy
 from .fleet.operator import OperatorParams

@@ -15,6 +15,7 @@ from .core.clock import POOLS, format_clock
 from .core.errors import InputError, SumoError
 from .core.files import write_text_atomic
 from .core.trips import TripFilter
+from .core.zone_placement import ZONE_PLACEMENTS
 from .fleet.signals import SIGNALS
 from .fleet.simulation import SimulationConfig
 
@@ -104,6 +105,16 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"outputs in {out}")
 
 
+def _zone_map(args: argparse.Namespace):
+    """The zone map the arguments name (read now, so that a bad file is reported first), or
+    None for TLC's shipped taxi zones."""
+    from .core.zones import ID_PROPERTY, TLC_ZONES, load_zone_map
+
+    if not args.zones and args.zone_id_property == ID_PROPERTY:
+        return None
+    return load_zone_map(args.zones or TLC_ZONES, args.zone_id_property)
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> None:
     from .calibration.outputs import write_outputs
     from .calibration.pipeline import calibrate
@@ -126,7 +137,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
             huber_s=args.rsm_huber_s,
             smoothing=args.rsm_smoothing,
         ),
-        trip_filter=replace(_CAL.trip_filter, timezone=args.timezone),
+        placement=replace(
+            _CAL.placement, zone_placement=args.zone_placement, zone_points=args.zone_points
+        ),
+        trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
     )
     cal = calibrate(
         _network_arg(args.net, not args.quiet),
@@ -135,6 +149,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         boundary=args.boundary,
         columns=_parse_pairs(args.columns, "--columns", "FIELD=COLUMN"),
         progress=not args.quiet,
+        zones=_zone_map(args),
     )
     write_outputs(cal, args.out, plots=not args.no_plots, progress=not args.quiet)
     _print_summary(cal.summary, Path(args.out))
@@ -280,7 +295,9 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         demand_scale=args.demand_scale,
         seed=args.seed,
         boundary=args.boundary,
+        trip_filter=replace(_CAL.trip_filter, time_format=args.time_format),
         progress=progress,
+        zones=_zone_map(args),
     )
     first, last = request_span(requests, config.drain_s)
     config = replace(
@@ -322,6 +339,22 @@ def _add_common(p: argparse.ArgumentParser, pool_help: str) -> None:
     p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
     p.add_argument("--seed", type=int, default=_CAL.seed, help="random seed")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+
+
+def _add_zones(p: argparse.ArgumentParser, zones_help: str) -> None:
+    from .core.zones import ID_PROPERTY
+
+    p.add_argument("--zones", help=zones_help)
+    p.add_argument(
+        "--zone-id-property",
+        default=ID_PROPERTY,
+        help="the zone map's property (or shapefile field) holding the zone IDs of the trips",
+    )
+    p.add_argument(
+        "--time-format",
+        default="",
+        help="strftime format of text times, such as '%%m/%%d/%%Y %%H:%%M' (default: ISO 8601)",
+    )
 
 
 def _add_cluster(p: argparse.ArgumentParser) -> None:
@@ -400,6 +433,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, "fold days onto one by time of day")
     p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
     p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
+    _add_zones(p, "zone map of zone-level trips (GeoJSON, or a shapefile .shp/.zip)")
+    p.add_argument(
+        "--zone-placement",
+        choices=ZONE_PLACEMENTS,
+        default=_CAL.placement.zone_placement,
+        help="how a zone-level trip's ends are placed in its zones: by its metered distance, "
+        "at random, or at the zones' centres",
+    )
+    p.add_argument(
+        "--zone-points",
+        type=int,
+        default=_CAL.placement.zone_points,
+        help="candidate end points per zone",
+    )
     p.add_argument(
         "--jobs",
         type=int,
@@ -439,7 +486,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_common(p, "fold days onto one by time of day, as in calibration")
     p.add_argument("--cell-m", type=float, default=_SIM.cell_m, help="rebalancing region side [m]")
-    p.add_argument("--zones", help="GeoJSON of rebalancing zones, one per Feature (default: cells)")
+    _add_zones(
+        p,
+        "zone map: places zone-level trips and gives the rebalancing regions, one per zone "
+        "(GeoJSON, one region per Feature, or a shapefile .shp/.zip; default: TLC's taxi zones "
+        "for zone-level trips, --cell-m cells as regions)",
+    )
     p.add_argument(
         "--speed-correction",
         default="auto",

@@ -32,6 +32,7 @@ from .core.network import build_network, load_network
 from .core.placement import PlacementOptions
 from .core.trips import TripFilter
 from .core.weights import TravelTimes, weight_file_name
+from .core.zones import ID_PROPERTY, TLC_ZONES, ZoneMap, load_zone_map
 from .fleet.operator import OperatorParams
 from .fleet.simulation import SimulationConfig
 
@@ -50,7 +51,7 @@ _RSM_KEYS = {f"rsm_{name}": name for name in _names(RsmOptions)}
 _PLACEMENT_KEYS = _names(PlacementOptions)
 _SECTIONS = {
     "network": {"osm", "net", "netconvert_config", "boundary"},
-    "trips": {"files", "columns", "timezone"},
+    "trips": {"files", "columns", "timezone", "time_format", "zones", "zone_id_property"},
     "calibration": (_names(CalibrationConfig) - {"trip_filter", "rsm", "placement", "cluster"})
     | set(_RSM_KEYS)
     | _PLACEMENT_KEYS,
@@ -135,6 +136,7 @@ class Scenario:
     columns: dict[str, str]
     config: CalibrationConfig
     out_dir: Path
+    zones: ZoneMap | None = None
     raw: dict[str, Any] = field(default_factory=dict)
     sweep: SweepSpec | None = None
 
@@ -193,8 +195,9 @@ def load_scenario(path: str | Path) -> Scenario:
     if "address" in doc.get("cluster", {}):
         cal["cluster"] = str(doc["cluster"]["address"])
     flt = dict(doc.get("filter", {}))
-    if "timezone" in trips:
-        flt["timezone"] = trips["timezone"]
+    for key in ("timezone", "time_format"):
+        if key in trips:
+            flt[key] = trips[key]
     try:
         config = CalibrationConfig(
             **cal,
@@ -204,7 +207,17 @@ def load_scenario(path: str | Path) -> Scenario:
         ).validated()
     except (TypeError, InputError) as exc:
         raise InputError(f"{path}: {exc}") from None
-    sweep = _sweep_spec(path, doc["simulate"], config) if "simulate" in doc else None
+    zones = None
+    if "zones" in trips or "zone_id_property" in trips:
+        zone_file = rel(trips.get("zones")) or TLC_ZONES
+        try:
+            zones = load_zone_map(zone_file, str(trips.get("zone_id_property", ID_PROPERTY)))
+        except InputError as exc:
+            raise InputError(f"{path}: [trips] zones: {exc}") from None
+    sim = dict(doc.get("simulate", {}))
+    if "zones" in trips and "zones" not in sim:  # the trips' zones are the regions too
+        sim["zones"] = str(rel(trips["zones"]))
+    sweep = _sweep_spec(path, sim, config) if "simulate" in doc else None
     name = str(doc.get("name", path.stem))
     out_dir = rel(doc.get("output", {}).get("dir")) or (Path.cwd() / "results" / name)
     return Scenario(
@@ -218,6 +231,7 @@ def load_scenario(path: str | Path) -> Scenario:
         columns=dict(trips.get("columns", {})),
         config=config,
         out_dir=out_dir,
+        zones=zones,
         raw=doc,
         sweep=sweep,
     )
@@ -235,7 +249,13 @@ def run_scenario(
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     net = sc.network_file(progress)
     cal = calibrate(
-        net, sc.trip_files, sc.config, boundary=sc.boundary, columns=sc.columns, progress=progress
+        net,
+        sc.trip_files,
+        sc.config,
+        boundary=sc.boundary,
+        columns=sc.columns,
+        progress=progress,
+        zones=sc.zones,
     )
     out = Path(out_dir or sc.out_dir)
     written = write_outputs(cal, out, plots=plots, progress=progress)
@@ -262,6 +282,7 @@ def scenario_requests(sc: Scenario, network, begin_s: float | None, end_s: float
         columns=sc.columns,
         trip_filter=sc.config.trip_filter,
         placement=sc.config.placement,
+        zones=sc.zones,
     )
 
 

@@ -12,6 +12,7 @@ from ..core.cluster import check_address
 from ..core.errors import InputError
 from ..core.placement import PlacementOptions
 from ..core.trips import TripFilter
+from ..core.zone_placement import ZONE_PLACEMENTS
 from .periods import validate_period
 from .rsm import RsmOptions
 from .solvers import DEFAULT_SOLVER, SOLVERS
@@ -67,6 +68,18 @@ class CalibrationConfig:
         ):
             if not value > 0:
                 raise InputError(f"{name} must be positive, got {value}")
+        if self.placement.zone_placement not in ZONE_PLACEMENTS:
+            raise InputError(
+                f"zone_placement must be one of {', '.join(ZONE_PLACEMENTS)}, got "
+                f"{self.placement.zone_placement!r}"
+            )
+        if self.placement.zone_points < 1:
+            raise InputError(f"zone_points must be at least 1, got {self.placement.zone_points}")
+        for name in ("zone_window_m", "zone_max_gap_m"):
+            if not getattr(self.placement, name) >= 0:
+                raise InputError(
+                    f"{name} must be non-negative, got {getattr(self.placement, name)}"
+                )
         if self.jobs < 0:
             raise InputError(
                 f"jobs must be 0 (one per core) or a number of processes, got {self.jobs}"

@@ -27,8 +27,10 @@ from ..core.errors import InputError
 from ..core.network import Network, load_network
 from ..core.placement import Placement, place_chunks, rebatched, timed_chunks
 from ..core.progress import progress_bar
-from ..core.trips import ReadCounts, iter_trips
+from ..core.trips import ReadCounts, iter_trips, trip_layout
 from ..core.versions import package_versions
+from ..core.zone_placement import points_for, zone_summary
+from ..core.zones import ZoneMap
 from .config import CalibrationConfig, json_number
 from .evaluation import assign_folds, held_out_times, in_sample_times
 from .fitting import FitJob, FitRunner, fit_period, plan_jobs, rsm_windows, run_jobs
@@ -73,6 +75,7 @@ def calibrate(
     boundary: str | Path | None = None,
     columns: Mapping[str, str] | None = None,
     progress: bool = False,
+    zones: ZoneMap | str | Path | None = None,
 ) -> Calibration:
     """Fit per-edge, per-period travel-time factors from recorded trips.
 
@@ -87,19 +90,35 @@ def calibrate(
     boundary
         Optional GeoJSON polygon trips must start and end in.
     columns
-        Column names of other trip layouts (see :data:`sumo_scaling.core.trips.TLC_2016_COLUMNS`).
+        Field -> column name, overriding the layout recognised from the files' header (see
+        :data:`sumo_scaling.core.layouts.LAYOUTS`).
     progress
         Show progress on stderr.
+    zones
+        The zone map of zone-level trips (a :class:`~sumo_scaling.core.zones.ZoneMap` or its
+        file; default: TLC's taxi zones, shipped).
     """
     config = config.validated()
     net = network if isinstance(network, Network) else load_network(network)
+    inputs = TripInputs(trip_files, boundary, columns, zones)
     with connect(config.cluster) if config.cluster else nullcontext() as client:
-        return _calibrate(net, trip_files, config, boundary, columns, progress, client)
+        return _calibrate(net, inputs, config, progress, client)
 
 
-def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> Calibration:
+@dataclass(frozen=True)
+class TripInputs:
+    """Where a calibration's trips come from: the files, the boundary, the column names and
+    the zone map (see :func:`calibrate`)."""
+
+    files: Any
+    boundary: str | Path | None = None
+    columns: Mapping[str, str] | None = None
+    zones: ZoneMap | str | Path | None = None
+
+
+def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration:
     """:func:`calibrate` on a loaded network, with a Dask ``client`` or none."""
-    placed, read = _read_and_place(net, trip_files, config, boundary, columns, progress, client)
+    placed, read = _read_and_place(net, inputs, config, progress, client)
     trips = placed.trips
     clock = time.perf_counter()
     begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
@@ -125,6 +144,8 @@ def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> 
         "n_trips_read": read["n_read"],
         "n_trips_used": int(len(trips)),
         "dropped": {k: int(v) for k, v in read["dropped"].items()},
+        "layout": read["layout"],
+        **({"zones": read["zones"]} if "zones" in read else {}),
         "distance_offset": placed.distance_offset,
         "n_periods": int(len(begin_s)),
         "trips_per_period": {
@@ -157,17 +178,17 @@ def _calibrate(net, trip_files, config, boundary, columns, progress, client) -> 
 
 
 def _read_and_place(
-    net: Network,
-    trip_files,
-    config: CalibrationConfig,
-    boundary,
-    columns,
-    progress: bool,
-    client: Any,
+    net: Network, inputs: TripInputs, config: CalibrationConfig, progress: bool, client: Any
 ) -> tuple[Placement, dict]:
     """The trips of the pooled days, cleaned and placed on the network chunk by chunk as they
     are read, with their period's begin (``period_begin_s``); and what reading them counted
-    (rows, drops, day, timings)."""
+    (rows, drops, layout, zones, day, timings)."""
+    layout, _ = trip_layout(inputs.files, inputs.columns)
+    zones = None
+    if layout.zones:
+        zones = points_for(
+            net, inputs.zones, config.placement.zone_points, inputs.boundary, config.seed, progress
+        )
     counts = ReadCounts()
     if config.pool == "weekdays":
         counts.dropped["outside_pool_days"] = 0
@@ -186,15 +207,24 @@ def _read_and_place(
             yield chunk[second >= 0]
 
     with progress_bar(progress, "read, match and route trips", " rows") as bar:
-        chunks = iter_trips(trip_files, net, boundary, columns, config.trip_filter, counts, bar=bar)
+        chunks = iter_trips(
+            inputs.files, net, inputs.boundary, inputs.columns, config.trip_filter, counts, bar=bar
+        )
         batches = rebatched(pooled(chunks), placement.CHUNK_TRIPS)
         workers = config.jobs or os.cpu_count() or 1
         placed = place_chunks(
-            client, net, batches, counts.dropped, config.placement, config.trip_filter, workers
+            client,
+            net,
+            batches,
+            counts.dropped,
+            config.placement,
+            config.trip_filter,
+            workers,
+            zones=zones,
         )
     if placed is None or placed.trips.empty:
         raise InputError(
-            f"no usable trips in {trip_files}: all {counts.n_read} rows dropped "
+            f"no usable trips in {inputs.files}: all {counts.n_read} rows dropped "
             f"({_nonzero(counts.dropped)})"
         )
     day = min(first_day)
@@ -206,6 +236,8 @@ def _read_and_place(
     return placed, {
         "n_read": counts.n_read,
         "dropped": counts.dropped,
+        "layout": {"name": layout.name, "description": layout.description},
+        **({"zones": zone_summary(zones, config.placement, layout)} if zones else {}),
         "day": day,
         "timings_s": timings,
     }

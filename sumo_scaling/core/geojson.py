@@ -20,7 +20,7 @@ def _polygons(path: str | Path, what: str) -> list[list[np.ndarray]]:
         raise InputError(f"{path} is not valid GeoJSON: {exc}") from None
     try:
         is_collection = doc.get("type") == "FeatureCollection"
-        parts = [_rings(f) for f in (doc.get("features", []) if is_collection else [doc])]
+        parts = [rings_of(f) for f in (doc.get("features", []) if is_collection else [doc])]
     except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:
         missing = "missing " if isinstance(exc, KeyError) else ""
         raise InputError(f"{path}: malformed GeoJSON polygon ({missing}{exc})") from None
@@ -29,15 +29,15 @@ def _polygons(path: str | Path, what: str) -> list[list[np.ndarray]]:
     return parts
 
 
-def _rings(obj: Mapping) -> list[np.ndarray]:
+def rings_of(obj: Mapping) -> list[np.ndarray]:
     """Rings (lon/lat arrays) of the Polygons and MultiPolygons in a GeoJSON object."""
     kind = obj.get("type")
     if kind == "FeatureCollection":
-        return [r for f in obj.get("features", []) for r in _rings(f)]
+        return [r for f in obj.get("features", []) for r in rings_of(f)]
     if kind == "Feature":
-        return _rings(obj.get("geometry") or {})
+        return rings_of(obj.get("geometry") or {})
     if kind == "GeometryCollection":
-        return [r for g in obj.get("geometries", []) for r in _rings(g)]
+        return [r for g in obj.get("geometries", []) for r in rings_of(g)]
     if kind == "Polygon":
         return [_ring(r) for r in obj["coordinates"]]
     if kind == "MultiPolygon":

@@ -1,6 +1,7 @@
-"""Place cleaned trips on the network: candidate edges at both ends, then the route whose length
-is closest to the recorded distance, then the path-speed rule. Both halves place their trips here:
-the calibration its observations, the fleet simulation its requests."""
+"""Place cleaned trips on the network: candidate edges at both ends (near a coordinate, or inside
+a taxi zone: :mod:`~sumo_scaling.core.zone_placement`), then the route whose length is closest
+to the recorded distance, then the path-speed rule. Both halves place their trips here: the
+calibration its observations, the fleet simulation its requests."""
 
 from __future__ import annotations
 
@@ -20,18 +21,29 @@ from .heap import trim_heap
 from .matching import Candidates, EdgeMatcher
 from .network import Network
 from .progress import status
-from .routing import Router
+from .routing import Router, Routes
 from .trips import MPH_TO_MPS, TripFilter
+from .zone_placement import ZonePoints, choose_points
 
 
 @dataclass(frozen=True)
 class PlacementOptions:
-    """How trip ends are matched to edges: up to ``candidates`` edges per end within
-    ``match_radius_m``, those farther than the nearest plus ``match_tolerance_m`` left out."""
+    """How trip ends are matched to edges.
+
+    A coordinate: up to ``candidates`` edges within ``match_radius_m``, those farther than the
+    nearest plus ``match_tolerance_m`` left out. A taxi zone: ``zone_points`` candidate points
+    per zone, a pair of them chosen by ``zone_placement`` (``distance``: among the pairs whose
+    route is within ``zone_window_m`` of the meter, else the closest within
+    ``zone_max_gap_m``; ``uniform``; ``centroid``), see :mod:`.zone_placement`.
+    """
 
     candidates: int = 4
     match_radius_m: float = 100.0
     match_tolerance_m: float = 30.0
+    zone_points: int = 32
+    zone_placement: str = "distance"
+    zone_window_m: float = 100.0
+    zone_max_gap_m: float = 500.0
 
 
 @dataclass(frozen=True)
@@ -123,35 +135,27 @@ def place_trips(
     options: PlacementOptions = PlacementOptions(),
     trip_filter: TripFilter = TripFilter(),
     progress: bool = False,
+    zones: ZonePoints | None = None,
 ) -> Placement:
-    """Match and route ``trips`` (from :func:`sumo_scaling.core.trips.read_trips`).
+    """Match and route ``trips`` (from :func:`sumo_scaling.core.trips.read_trips`); trips with
+    ``pickup_zone``/``dropoff_zone`` take their ends from ``zones``.
 
-    Drops are counted into ``dropped``: ``unmatched``, ``unroutable`` and
-    ``path_speed_above_max`` (route distance / recorded duration above the filter's maximum).
+    Drops are counted into ``dropped``: ``unmatched`` (or the zone reasons of
+    :func:`.zone_placement.choose_points`), ``unroutable`` and ``path_speed_above_max`` (route
+    distance / recorded duration above the filter's maximum).
     """
-    clock = time.perf_counter()
-    status(progress, f"match: {len(trips)} trips, {2 * len(trips)} points")
-    matcher = EdgeMatcher(net)
-    kw = dict(
-        k=options.candidates, radius_m=options.match_radius_m, tolerance_m=options.match_tolerance_m
-    )
-    co = matcher.candidates(trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy(), **kw)
-    cd = matcher.candidates(trips.dropoff_x.to_numpy(), trips.dropoff_y.to_numpy(), **kw)
-    matched = co.matched & cd.matched
-    dropped["unmatched"] = int((~matched).sum())
-    trips = trips[matched].reset_index(drop=True)
-    co, cd = (Candidates(c.edge[matched], c.pos_m[matched], c.dist_m[matched]) for c in (co, cd))
-    timings = {"match": time.perf_counter() - clock}
-
-    clock = time.perf_counter()
-    routes = Router(net).route(co, cd, trips.distance_m.to_numpy(), progress=progress)
-    timings["route"] = time.perf_counter() - clock
-    dropped["unroutable"] = int((~routes.ok).sum())
+    if "pickup_zone" in trips.columns:
+        if zones is None:
+            raise ValueError("zone-level trips need the zones' candidate points")
+        trips, routes, timings = _route_zone_trips(net, trips, dropped, options, zones, progress)
+    else:
+        trips, routes, timings = _route_coordinate_trips(net, trips, dropped, options, progress)
     offset = np.abs(routes.distance_m - trips.distance_m.to_numpy())[routes.ok]
+    offset = offset[np.isfinite(offset)]  # a file without distances has none
     with np.errstate(invalid="ignore", divide="ignore"):
         path_speed = routes.distance_m / trips.duration_s.to_numpy()
     too_fast = routes.ok & (path_speed > trip_filter.max_path_speed_mph * MPH_TO_MPS)
-    dropped["path_speed_above_max"] = int(too_fast.sum())
+    dropped["path_speed_above_max"] += int(too_fast.sum())
     use = np.flatnonzero(routes.ok & ~too_fast)
     trips = trips.iloc[use].reset_index(drop=True)
     trips["network_distance_m"] = routes.distance_m[use]
@@ -163,6 +167,72 @@ def place_trips(
     trips["free_flow_s"] = a @ net.free_flow_time_s
     od_key = routes.origin[use] * net.n_edges + routes.destination[use]
     return Placement(trips, a, od_key, offset, timings)
+
+
+def _route_coordinate_trips(
+    net: Network, trips: pd.DataFrame, dropped: Counter, options: PlacementOptions, progress
+) -> tuple[pd.DataFrame, Routes, dict]:
+    """Trips matched at both ends (the unmatched dropped), and their routes."""
+    clock = time.perf_counter()
+    status(progress, f"match: {len(trips)} trips, {2 * len(trips)} points")
+    matcher = EdgeMatcher(net)
+    kw = dict(
+        k=options.candidates, radius_m=options.match_radius_m, tolerance_m=options.match_tolerance_m
+    )
+    co = matcher.candidates(trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy(), **kw)
+    cd = matcher.candidates(trips.dropoff_x.to_numpy(), trips.dropoff_y.to_numpy(), **kw)
+    matched = co.matched & cd.matched
+    dropped["unmatched"] += int((~matched).sum())
+    trips = trips[matched].reset_index(drop=True)
+    co, cd = (Candidates(c.edge[matched], c.pos_m[matched], c.dist_m[matched]) for c in (co, cd))
+    timings = {"match": time.perf_counter() - clock}
+    clock = time.perf_counter()
+    routes = Router(net).route(co, cd, trips.distance_m.to_numpy(), progress=progress)
+    dropped["unroutable"] += int((~routes.ok).sum())
+    timings["route"] = time.perf_counter() - clock
+    return trips, routes, timings
+
+
+def _route_zone_trips(
+    net: Network,
+    trips: pd.DataFrame,
+    dropped: Counter,
+    options: PlacementOptions,
+    zones: ZonePoints,
+    progress: bool,
+) -> tuple[pd.DataFrame, Routes, dict]:
+    """Zone-level trips with the points chosen for their ends, and their routes."""
+    clock = time.perf_counter()
+    status(progress, f"place: {len(trips)} zone-level trips")
+    origin, dest, distance = choose_points(
+        zones, trips, dropped, options.zone_placement, options.zone_window_m, options.zone_max_gap_m
+    )
+    timings = {"match": time.perf_counter() - clock}
+    clock = time.perf_counter()
+    o, d = np.maximum(origin, 0), np.maximum(dest, 0)
+    routes = Router(net).paths(
+        np.where(origin >= 0, zones.edge[o], -1),
+        zones.pos_m[o],
+        np.where(dest >= 0, zones.edge[d], -1),
+        zones.pos_m[d],
+        distance,
+        progress=progress,
+    )
+    timings["route"] = time.perf_counter() - clock
+    return _with_zone_points(net, trips, zones, origin, dest), routes, timings
+
+
+def _with_zone_points(
+    net: Network, trips: pd.DataFrame, zones: ZonePoints, origin: np.ndarray, dest: np.ndarray
+) -> pd.DataFrame:
+    """``trips`` with the coordinates of the points chosen for their ends (NaN: none)."""
+    out = trips.copy()
+    for end, point in (("pickup", origin), ("dropoff", dest)):
+        xy = np.where(point[:, None] >= 0, zones.xy[np.maximum(point, 0)], np.nan)
+        lon, lat = net.xy_to_lonlat(xy[:, 0], xy[:, 1])
+        out[f"{end}_lon"], out[f"{end}_lat"] = lon, lat
+        out[f"{end}_x"], out[f"{end}_y"] = xy[:, 0], xy[:, 1]
+    return out
 
 
 #: Trips per chunk when trips are placed as they are read, locally or as Dask tasks: enough that
@@ -195,6 +265,7 @@ def place_chunks(
     options: PlacementOptions = PlacementOptions(),
     trip_filter: TripFilter = TripFilter(),
     workers: int = 1,
+    zones: ZonePoints | None = None,
 ) -> Placement | None:
     """:func:`place_trips` on each chunk of trips as it comes, one :func:`pickup_pieces` piece
     at a time: in this process (``client`` None, ``workers`` 1), in ``workers`` local processes,
@@ -207,11 +278,13 @@ def place_chunks(
     clock, reading, per_chunk = time.perf_counter(), [0.0], []
     pieces = _pieces(timed_chunks(chunks, reading), per_chunk)
     if client is not None:
-        shared = {"net": net, "options": options, "trip_filter": trip_filter}
+        shared = {"net": net, "options": options, "trip_filter": trip_filter, "zones": zones}
         done = dict(map_tasks(client, _place_piece, pieces, shared, per_thread=2 * PIECES))
         placed = [done.pop(i) for i in range(len(done))]  # in the pieces' order
     else:
-        place = partial(_place_piece, net=net, options=options, trip_filter=trip_filter)
+        place = partial(
+            _place_piece, net=net, options=options, trip_filter=trip_filter, zones=zones
+        )
         placed = list(forked_map(place, pieces, workers, ahead=2 * PIECES * workers))
     for _, counts in placed:
         dropped.update(counts)
@@ -240,11 +313,14 @@ PIECE_TRIPS_MIN = 1000
 
 def pickup_pieces(trips: pd.DataFrame, n: int = PIECES) -> list[np.ndarray]:
     """Row positions of ``trips`` in ``n`` pieces of about equal size (fewer for small chunks),
-    cut across the longer extent of their pickups, so that the pieces' routes start from
-    mostly different edges."""
+    cut across the longer extent of their pickups (or by pickup zone), so that the pieces'
+    routes start from mostly different edges."""
     n = max(1, min(n, len(trips) // PIECE_TRIPS_MIN))
-    x, y = trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy()
-    across = x if len(x) and np.ptp(x) >= np.ptp(y) else y
+    if "pickup_zone" in trips.columns:
+        across = trips.pickup_zone.to_numpy()
+    else:
+        x, y = trips.pickup_x.to_numpy(), trips.pickup_y.to_numpy()
+        across = x if len(x) and np.ptp(x) >= np.ptp(y) else y
     order = np.argsort(across, kind="stable")
     return [np.sort(rows) for rows in np.array_split(order, n)]
 
@@ -282,7 +358,9 @@ def _in_row_order(parts: list[Placement]) -> Placement:
     )
 
 
-def _place_piece(trips, net, options, trip_filter) -> tuple[Placement, Counter]:
+def _place_piece(trips, net, options, trip_filter, zones) -> tuple[Placement, Counter]:
     dropped: Counter = Counter()
-    placed = place_trips(net, trips.reset_index(drop=True), dropped, options, trip_filter)
+    placed = place_trips(
+        net, trips.reset_index(drop=True), dropped, options, trip_filter, zones=zones
+    )
     return placed, dropped

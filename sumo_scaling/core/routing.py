@@ -111,6 +111,32 @@ class Router:
             _tick(bar, len(src))
         return net
 
+    def pair_distances(
+        self, o: np.ndarray, po: np.ndarray, d: np.ndarray, pd_: np.ndarray, block: int = 256
+    ) -> np.ndarray:
+        """Shortest route length from position ``po`` on edge ``o`` to ``pd_`` on ``d``, for
+        every item (inf: unreachable)."""
+        return self._pair_distances(o, po, d, pd_, np.full(len(o), np.inf), block, None)
+
+    def paths(
+        self,
+        o: np.ndarray,
+        po: np.ndarray,
+        d: np.ndarray,
+        pd_: np.ndarray,
+        distance_m: np.ndarray,
+        block: int = 256,
+        progress: bool = False,
+    ) -> Routes:
+        """The shortest routes of given end positions whose lengths ``distance_m`` are known
+        (from :meth:`pair_distances`; NaN or inf: no route, ``ok`` false)."""
+        ok = np.isfinite(distance_m) & (o >= 0) & (d >= 0)
+        o, d = np.where(ok, o, -1), np.where(ok, d, -1)
+        dist = np.where(ok, distance_m, np.nan)
+        with progress_bar(progress, "route", " origins", len(np.unique(o[ok]))) as bar:
+            ptr, edges, frac = self._paths(o, po, d, pd_, dist, ok, block, bar)
+        return Routes(ok, o, po, d, pd_, dist, ptr, edges, frac)
+
     def route(
         self,
         origins: Candidates,

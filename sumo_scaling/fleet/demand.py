@@ -14,7 +14,7 @@ import pandas as pd
 
 from ..core.errors import InputError
 from ..core.files import write_atomic
-from ..core.trips import TLC_2016_COLUMNS
+from ..core.layouts import TLC_2016_COLUMNS
 
 EARTH_M_PER_DEG = 111_320.0
 
@@ -115,7 +115,8 @@ def scale_demand(
     idx = np.sort(rng.choice(len(trips), size=n, replace=scale > 1.0))
     out = trips.iloc[idx].reset_index(drop=True).copy()
     for col in ("pickup_x", "pickup_y", "dropoff_x", "dropoff_y"):
-        out[col] = out[col].to_numpy() + rng.normal(0.0, jitter_m, n)
+        if col in out.columns:  # zone-level trips are placed in their zones later
+            out[col] = out[col].to_numpy() + rng.normal(0.0, jitter_m, n)
     t = out.request_time_s.to_numpy() + rng.uniform(-time_jitter_s, time_jitter_s, n)
     out["request_time_s"] = np.clip(np.round(t), begin_s, np.nextafter(end_s, begin_s))
     return out.sort_values("request_time_s", kind="stable").reset_index(drop=True)

@@ -15,6 +15,8 @@ from ..core.errors import InputError
 from ..core.network import Network
 from ..core.placement import PlacementOptions, place_trips
 from ..core.trips import TripFilter, read_trips
+from ..core.zone_placement import points_for
+from ..core.zones import ZoneMap
 from .demand import scale_demand
 
 
@@ -31,13 +33,15 @@ def build_requests(
     trip_filter: TripFilter = TripFilter(),
     placement: PlacementOptions = PlacementOptions(),
     progress: bool = False,
+    zones: ZoneMap | str | Path | None = None,
 ) -> tuple[pd.DataFrame, sp.csr_matrix, Counter]:
     """Requests of the simulated day, sorted by request time.
 
     Trips are cleaned by ``trip_filter``, placed on the day by pickup time (``pool`` as in
     calibration: ``weekdays``/``all`` fold days onto one by time of day), kept if requested in
     ``[begin_s, end_s)``, scaled by ``demand_scale`` (:func:`.demand.scale_demand`), then matched
-    by ``placement`` and routed on the shortest-distance path, as the calibration places trips.
+    by ``placement`` and routed on the shortest-distance path, as the calibration places trips
+    (zone-level trips by the ``zones`` map, default TLC's taxi zones).
 
     Returns
     -------
@@ -51,6 +55,7 @@ def build_requests(
     trips, dropped = read_trips(
         trip_files, network, boundary, columns, trip_filter, progress=progress
     )
+    layout = trips.attrs["layout"]
     second, _ = seconds_of_day(trips.pickup_time.to_numpy(), pool)
     trips["request_time_s"] = second.astype(float)
     window = (second >= max(begin_s, 0.0)) & (second < end_s)  # -1: not a pooled day
@@ -59,7 +64,12 @@ def build_requests(
     trips = scale_demand(trips, demand_scale, begin_s, end_s, seed=seed)
     if trips.empty:
         raise InputError(f"no trips of {trip_files} fall between {begin_s} s and {end_s} s")
-    placed = place_trips(network, trips, dropped, placement, trip_filter, progress)
+    points = None
+    if layout.zones:
+        if demand_scale != 1.0:  # each drawn copy gets its own draw of end points
+            trips["source_row"] = np.arange(len(trips), dtype=np.int64)
+        points = points_for(network, zones, placement.zone_points, boundary, seed, progress)
+    placed = place_trips(network, trips, dropped, placement, trip_filter, progress, points)
     trips, a = placed.trips, placed.route_matrix
     order = np.argsort(trips.request_time_s.to_numpy(), kind="stable")
     trips, a = trips.iloc[order].reset_index(drop=True), a[order]

@@ -21,11 +21,11 @@ import scipy.sparse as sp
 
 from ..core.clock import DAY_S
 from ..core.errors import InputError
-from ..core.geojson import load_zones
 from ..core.network import Network
 from ..core.progress import progress_bar
 from ..core.tripinfo import empty_tripinfo, read_teleports, read_tripinfo
 from ..core.weights import TravelTimes
+from ..core.zones import region_rings
 from .dispatcher import Dispatcher
 from .kpis import SimulationResult, kpi_dict, request_table, vehicle_table, write_results
 from .ledger import FleetState, RequestLedger
@@ -96,7 +96,7 @@ class SimulationConfig:
         if not (self.drain_s >= 0 and self.first_margin_s >= 0):
             raise InputError("drain_s and first_margin_s must be non-negative")
         if self.zones:
-            load_zones(self.zones)  # a clear error now rather than once SUMO runs
+            region_rings(self.zones)  # a clear error now rather than once SUMO runs
         return self
 
 
@@ -145,7 +145,7 @@ def simulate(
     work = out / ".sumo"
     work.mkdir(parents=True, exist_ok=True)
     tripinfo = work / "tripinfo.xml"
-    zones = load_zones(config.zones) if config.zones else None
+    zones = region_rings(config.zones) if config.zones else None
     ctl = FleetController(network, config.operator, config.cell_m, zones=zones)
     ledger, errors = RequestLedger(requests), ErrorLog()
     sumo = SumoTaxis(network, errors)
