@@ -155,6 +155,40 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     _print_summary(cal.summary, Path(args.out))
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> None:
+    from .calibration.scoring import evaluate_weights, write_evaluation
+
+    config = replace(
+        _CAL,
+        pool=args.pool,
+        seed=args.seed,
+        placement=replace(
+            _CAL.placement, zone_placement=args.zone_placement, zone_points=args.zone_points
+        ),
+        trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
+    )
+    evaluation = evaluate_weights(
+        _network_arg(args.net, not args.quiet),
+        args.weights,
+        args.trips,
+        config,
+        boundary=args.boundary,
+        columns=_parse_pairs(args.columns, "--columns", "FIELD=COLUMN"),
+        zones=_zone_map(args),
+        progress=not args.quiet,
+    )
+    write_evaluation(evaluation, args.out)
+    s = evaluation.summary
+    print(f"trips read {s['n_trips_read']}, used {s['n_trips_used']} ({s['layout']['name']})")
+    print(f"{'weights':40} {'n':>7} {'p50 [min]':>10} {'p95 [min]':>10} {'mean [min]':>11} RMSLE")
+    for name, r in s["weights"].items():
+        print(
+            f"{name[-40:]:40} {r['n']:7d} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
+            f"{r['mean_abs_s'] / 60:11.2f} {r['rmsle']:.3f}"
+        )
+    print(f"outputs in {args.out}")
+
+
 def _cmd_run(args: argparse.Namespace) -> None:
     from .scenario import load_scenario, run_scenario
 
@@ -357,6 +391,22 @@ def _add_zones(p: argparse.ArgumentParser, zones_help: str) -> None:
     )
 
 
+def _add_zone_placement(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--zone-placement",
+        choices=ZONE_PLACEMENTS,
+        default=_CAL.placement.zone_placement,
+        help="how a zone-level trip's ends are placed in its zones: by its metered distance, "
+        "at random, or at the zones' centres",
+    )
+    p.add_argument(
+        "--zone-points",
+        type=int,
+        default=_CAL.placement.zone_points,
+        help="candidate end points per zone",
+    )
+
+
 def _add_cluster(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cluster",
@@ -434,19 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
     p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
     _add_zones(p, "zone map of zone-level trips (GeoJSON, or a shapefile .shp/.zip)")
-    p.add_argument(
-        "--zone-placement",
-        choices=ZONE_PLACEMENTS,
-        default=_CAL.placement.zone_placement,
-        help="how a zone-level trip's ends are placed in its zones: by its metered distance, "
-        "at random, or at the zones' centres",
-    )
-    p.add_argument(
-        "--zone-points",
-        type=int,
-        default=_CAL.placement.zone_points,
-        help="candidate end points per zone",
-    )
+    _add_zone_placement(p)
     p.add_argument(
         "--jobs",
         type=int,
@@ -461,6 +499,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
     p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="score weight files on the trips of any file",
+        formatter_class=_Help,
+        epilog="example:\n  sumo-scaling evaluate --net net.xml.gz --weights "
+        "march/weights_rsm.xml.gz --trips april.parquet --out eval",
+    )
+    p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
+    p.add_argument("--weights", required=True, nargs="+", help="edgeData weight files to score")
+    p.add_argument("--trips", required=True, nargs="+", help="trip files or globs to score on")
+    p.add_argument(
+        "--pool",
+        choices=POOLS,
+        default="all",
+        help="the weight files' clock: all or weekdays, time of day; none, seconds from "
+        "midnight of the trips' first day",
+    )
+    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
+    p.add_argument("--seed", type=int, default=_CAL.seed, help="random seed of zone placement")
+    p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
+    p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
+    _add_zones(p, "zone map of zone-level trips (GeoJSON, or a shapefile .shp/.zip)")
+    _add_zone_placement(p)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser(
         "simulate",

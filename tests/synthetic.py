@@ -6,6 +6,7 @@ from the project's router, and their durations from known per-edge factors.
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 from pathlib import Path
@@ -176,3 +177,40 @@ def make_trips(
             }
         )
     return pd.DataFrame(rows), net
+
+
+def quadrant_zones(net: Network, path: Path) -> Path:
+    """A GeoJSON zone map of the four quadrants of the network's extent (LocationID 1-4, row by
+    row from the south-west), a little larger than the network."""
+    x0, y0, x1, y1 = net.conv_boundary
+    xm, ym, pad = (x0 + x1) / 2, (y0 + y1) / 2, 300.0
+    boxes = [
+        (x0 - pad, y0 - pad, xm, ym),
+        (xm, y0 - pad, x1 + pad, ym),
+        (x0 - pad, ym, xm, y1 + pad),
+        (xm, ym, x1 + pad, y1 + pad),
+    ]
+    features = []
+    for k, (a, b, c, d) in enumerate(boxes, start=1):
+        lon, lat = net.xy_to_lonlat(np.array([a, c, c, a, a]), np.array([b, b, d, d, b]))
+        ring = [[float(u), float(v)] for u, v in zip(lon, lat)]
+        features.append(
+            {
+                "type": "Feature",
+                "properties": {"LocationID": k, "zone": f"quadrant {k}"},
+                "geometry": {"type": "Polygon", "coordinates": [ring]},
+            }
+        )
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
+    return path
+
+
+def zone_level(trips: pd.DataFrame, zones) -> pd.DataFrame:
+    """The zone-level rows TLC publishes for coordinate trips: tpep_ times, trip_distance and
+    each end's zone (264 outside every zone); coordinates dropped."""
+    out = trips[["VendorID", "tpep_pickup_datetime", "tpep_dropoff_datetime", "trip_distance"]]
+    out = out.copy()
+    for end, col in (("pickup", "PULocationID"), ("dropoff", "DOLocationID")):
+        found = zones.zone_of(trips[f"{end}_longitude"], trips[f"{end}_latitude"])
+        out[col] = np.where(found >= 0, found, 264)
+    return out

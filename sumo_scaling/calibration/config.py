@@ -73,8 +73,9 @@ class CalibrationConfig:
                 f"zone_placement must be one of {', '.join(ZONE_PLACEMENTS)}, got "
                 f"{self.placement.zone_placement!r}"
             )
-        if self.placement.zone_points < 1:
-            raise InputError(f"zone_points must be at least 1, got {self.placement.zone_points}")
+        for name in ("zone_points", "zone_routes"):
+            if getattr(self.placement, name) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self.placement, name)}")
         for name in ("zone_window_m", "zone_max_gap_m"):
             if not getattr(self.placement, name) >= 0:
                 raise InputError(

@@ -118,7 +118,7 @@ class TripInputs:
 
 def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration:
     """:func:`calibrate` on a loaded network, with a Dask ``client`` or none."""
-    placed, read = _read_and_place(net, inputs, config, progress, client)
+    placed, read = read_and_place(net, inputs, config, progress, client)
     trips = placed.trips
     clock = time.perf_counter()
     begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
@@ -177,7 +177,7 @@ def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration
     )
 
 
-def _read_and_place(
+def read_and_place(
     net: Network, inputs: TripInputs, config: CalibrationConfig, progress: bool, client: Any
 ) -> tuple[Placement, dict]:
     """The trips of the pooled days, cleaned and placed on the network chunk by chunk as they

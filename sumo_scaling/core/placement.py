@@ -21,7 +21,7 @@ from .heap import trim_heap
 from .matching import Candidates, EdgeMatcher
 from .network import Network
 from .progress import status
-from .routing import Router, Routes
+from .routing import MixedRoutes, Router, Routes
 from .trips import MPH_TO_MPS, TripFilter
 from .zone_placement import ZonePoints, choose_points
 
@@ -34,7 +34,9 @@ class PlacementOptions:
     nearest plus ``match_tolerance_m`` left out. A taxi zone: ``zone_points`` candidate points
     per zone, a pair of them chosen by ``zone_placement`` (``distance``: among the pairs whose
     route is within ``zone_window_m`` of the meter, else the closest within
-    ``zone_max_gap_m``; ``uniform``; ``centroid``), see :mod:`.zone_placement`.
+    ``zone_max_gap_m``; ``soft``: ``zone_routes`` such pairs, the trip's row their mean
+    weighted by a Gaussian of their gap to the meter of width ``zone_window_m``; ``uniform``;
+    ``centroid``), see :mod:`.zone_placement`.
     """
 
     candidates: int = 4
@@ -44,6 +46,7 @@ class PlacementOptions:
     zone_placement: str = "distance"
     zone_window_m: float = 100.0
     zone_max_gap_m: float = 500.0
+    zone_routes: int = 4
 
 
 @dataclass(frozen=True)
@@ -204,22 +207,71 @@ def _route_zone_trips(
     """Zone-level trips with the points chosen for their ends, and their routes."""
     clock = time.perf_counter()
     status(progress, f"place: {len(trips)} zone-level trips")
+    soft = options.zone_placement == "soft"
     origin, dest, distance = choose_points(
-        zones, trips, dropped, options.zone_placement, options.zone_window_m, options.zone_max_gap_m
+        zones,
+        trips,
+        dropped,
+        "distance" if soft else options.zone_placement,
+        options.zone_window_m,
+        options.zone_max_gap_m,
+        draws=options.zone_routes if soft else 1,
     )
     timings = {"match": time.perf_counter() - clock}
     clock = time.perf_counter()
     o, d = np.maximum(origin, 0), np.maximum(dest, 0)
-    routes = Router(net).paths(
-        np.where(origin >= 0, zones.edge[o], -1),
-        zones.pos_m[o],
-        np.where(dest >= 0, zones.edge[d], -1),
-        zones.pos_m[d],
-        distance,
+    candidates = Router(net).paths(
+        np.where(origin >= 0, zones.edge[o], -1).ravel(),
+        zones.pos_m[o].ravel(),
+        np.where(dest >= 0, zones.edge[d], -1).ravel(),
+        zones.pos_m[d].ravel(),
+        distance.ravel(),
         progress=progress,
     )
+    if soft:
+        weights = _kernel_weights(distance, trips.distance_m.to_numpy(), options.zone_window_m)
+        routes = _mixed(candidates, weights)
+        best = np.argmax(weights, axis=1)
+    else:
+        routes, best = candidates, np.zeros(len(trips), np.int64)
     timings["route"] = time.perf_counter() - clock
-    return _with_zone_points(net, trips, zones, origin, dest), routes, timings
+    rows = np.arange(len(trips))
+    chosen = _with_zone_points(net, trips, zones, origin[rows, best], dest[rows, best])
+    return chosen, routes, timings
+
+
+def _kernel_weights(distance_m: np.ndarray, metered_m: np.ndarray, width_m: float) -> np.ndarray:
+    """Each trip's weights over its candidate routes (rows summing to 1; 0 for none): a
+    Gaussian of the gap between route and meter, of standard deviation ``width_m``."""
+    gap = (distance_m - metered_m[:, None]) / max(width_m, 1e-9)
+    w = np.where(np.isfinite(gap), np.exp(-0.5 * np.nan_to_num(gap, nan=0.0) ** 2), 0.0)
+    w = np.where(np.isfinite(distance_m) & ~np.isfinite(metered_m)[:, None], 1.0, w)
+    total = w.sum(axis=1, keepdims=True)
+    return np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+
+
+def _mixed(candidates: Routes, weights: np.ndarray) -> MixedRoutes:
+    """The trips' rows as the weighted mean of their candidates' (rows of ``candidates`` in
+    trip-major order, ``weights`` trips x candidates per trip)."""
+    n, k = weights.shape
+    best = np.argmax(weights, axis=1)
+    pick = np.arange(n) * k + best
+    ok = weights.sum(axis=1) > 0
+    w = sp.csr_matrix(
+        (weights.ravel(), (np.repeat(np.arange(n), k), np.arange(n * k))), shape=(n, n * k)
+    )
+    w.eliminate_zeros()
+    c = candidates
+    return MixedRoutes(
+        ok,
+        np.where(ok, c.origin[pick], -1),
+        c.origin_pos_m[pick],
+        np.where(ok, c.destination[pick], -1),
+        c.destination_pos_m[pick],
+        np.where(ok, (weights * np.nan_to_num(c.distance_m.reshape(n, k))).sum(axis=1), np.nan),
+        w,
+        c,
+    )
 
 
 def _with_zone_points(

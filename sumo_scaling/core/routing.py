@@ -57,6 +57,26 @@ class Routes:
         return m if rows is None else m[rows]
 
 
+@dataclass(frozen=True)
+class MixedRoutes:
+    """Each trip's row the weighted mean of several candidate routes: ``weights`` (trips x
+    candidates, CSR) over the rows of ``candidates``; the ends and ``distance_m`` are those of
+    each trip's heaviest candidate (``ok``: it has one)."""
+
+    ok: np.ndarray
+    origin: np.ndarray
+    origin_pos_m: np.ndarray
+    destination: np.ndarray
+    destination_pos_m: np.ndarray
+    distance_m: np.ndarray
+    weights: sp.csr_matrix
+    candidates: Routes
+
+    def matrix(self, n_edges: int, rows: np.ndarray | None = None) -> sp.csr_matrix:
+        w = self.weights if rows is None else self.weights[rows]
+        return (w @ self.candidates.matrix(n_edges)).tocsr()
+
+
 class Router:
     """Batched shortest-distance router over a :class:`Network`'s passenger edges."""
 

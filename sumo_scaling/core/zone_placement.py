@@ -8,6 +8,8 @@ zones' points:
 - ``distance`` (the default): one drawn at random among the pairs whose route distance is within
   ``zone_window_m`` of the trip's metered distance, or, where none is, the closest pair if it is
   within ``zone_max_gap_m``; otherwise the trip is dropped as ``no_distance_match``;
+- ``soft``: several such draws, the trip's route row their mean weighted by a Gaussian of each
+  route's gap to the meter (:func:`~.placement.place_trips`);
 - ``uniform``: any pair, at random (files without a distance are placed so);
 - ``centroid``: the point nearest each zone's centre (the naive baseline).
 
@@ -29,7 +31,7 @@ from .progress import status
 from .routing import Router
 from .zones import ZoneMap
 
-ZONE_PLACEMENTS = ("distance", "uniform", "centroid")
+ZONE_PLACEMENTS = ("distance", "soft", "uniform", "centroid")
 REASONS_ZONES = ("unknown_zone", "zone_outside_network", "no_distance_match")
 
 
@@ -178,53 +180,56 @@ def choose_points(
     method: str = "distance",
     window_m: float = 100.0,
     max_gap_m: float = 500.0,
+    draws: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The candidate point at each end of every trip (-1 where it is dropped), and its route
-    distance. Counts ``unknown_zone``, ``zone_outside_network`` and ``no_distance_match``."""
+    """``draws`` candidate point pairs of every trip (arrays of shape (trips, draws); -1 where
+    the trip is dropped) and their route distances. Counts ``unknown_zone``,
+    ``zone_outside_network``, ``no_distance_match`` and ``unroutable``."""
     zo = points.zone_index(trips.pickup_zone.to_numpy())
     zd = points.zone_index(trips.dropoff_zone.to_numpy())
     unknown = (zo == -2) | (zd == -2)
     dropped["unknown_zone"] += int(unknown.sum())
     off = ~unknown & ((zo < 0) | (zd < 0))
     dropped["zone_outside_network"] += int(off.sum())
-    ok = ~unknown & ~off
     n, per = len(trips), points.per_zone
-    a = np.full(n, -1, np.int64)
-    b = np.full(n, -1, np.int64)
-    rows = np.flatnonzero(ok)
+    a = np.full((n, draws), -1, np.int64)
+    b = np.full((n, draws), -1, np.int64)
+    rows = np.flatnonzero(~unknown & ~off)
+    no_match = np.zeros(len(rows), bool)
     source = trips.source_row.to_numpy()[rows]
     zo, zd = zo[rows], zd[rows]
     metered = trips.distance_m.to_numpy()[rows]
     if method == "centroid":
-        a[rows], b[rows] = points.centre[zo], points.centre[zd]
-        same = a[rows] == b[rows]  # an intrazonal trip: the centre and a point drawn at random
-        b[rows[same]] = zd[same] * per + np.floor(
-            _draws(source[same], points.seed, 1) * points.count[zd[same]]
-        ).astype(np.int64)
+        a[rows], b[rows] = points.centre[zo, None], points.centre[zd, None]
+        same = np.flatnonzero(points.centre[zo] == points.centre[zd])  # intrazonal: one drawn
+        u = _draws(source[same], points.seed, 1)
+        b[rows[same]] = (zd[same] * per + np.floor(u * points.count[zd[same]]).astype(int))[:, None]
     else:
         pairs = zo * points.n_zones + zd
         uniq, inv = np.unique(pairs, return_inverse=True)
         block = _pair_blocks(points, uniq // points.n_zones, uniq % points.n_zones)
-        sorted_d = np.sort(block, axis=1)
         order = np.argsort(block, axis=1, kind="stable")
+        sorted_d = np.take_along_axis(block, order, axis=1)
         valid = np.isfinite(sorted_d).sum(axis=1)
-        u = _draws(source, points.seed, 0)
-        if method == "uniform" or not np.isfinite(metered).any():
-            pick = np.floor(u * valid[inv]).astype(np.int64)
-        else:
-            pick = _within_window(sorted_d, inv, metered, valid, u, window_m, max_gap_m)
-        found = pick >= 0
-        dropped["no_distance_match"] += int((~found & (valid[inv] > 0)).sum())
-        dropped["unroutable"] += int((valid[inv] == 0).sum())
-        j = order[inv[found], pick[found]]
-        a[rows[found]] = zo[found] * per + j // per
-        b[rows[found]] = zd[found] * per + j % per
+        by_meter = method != "uniform" and np.isfinite(metered).any()
+        for k in range(draws):
+            u = _draws(source, points.seed, k)
+            if by_meter:
+                pick = _within_window(sorted_d, inv, metered, valid, u, window_m, max_gap_m)
+            else:
+                pick = np.where(valid[inv] > 0, np.floor(u * valid[inv]).astype(np.int64), -1)
+            found = pick >= 0
+            j = order[inv[found], pick[found]]
+            a[rows[found], k] = zo[found] * per + j // per
+            b[rows[found], k] = zd[found] * per + j % per
+        no_match = (a[rows, 0] < 0) & (valid[inv] > 0)
+        dropped["no_distance_match"] += int(no_match.sum())
+    dist = np.full(a.shape, np.nan)
     placed = (a >= 0) & (b >= 0)
-    dist = np.full(n, np.nan)
     dist[placed] = points.distance_m[a[placed], b[placed]]
-    unreachable = placed & ~np.isfinite(dist)
-    dropped["unroutable"] += int(unreachable.sum())
-    a[unreachable], b[unreachable] = -1, -1
+    reached = np.isfinite(dist)
+    dropped["unroutable"] += int((~reached[rows].any(axis=1) & ~no_match).sum())
+    a[~reached], b[~reached] = -1, -1
     return a, b, dist
 
 
