@@ -18,7 +18,9 @@ Prints a table and writes JSON (default ``benchmarks/results.json``). Sections:
   the month's trips with MFM, SSM and RSM and no folds (reading, placing and memory at a month's
   volume);
 - ``day``: a dense synthetic weekday (~300,000 trips resampled from the March 2016 sample) end to
-  end through the CLI, wall time and peak memory;
+  end through the CLI, wall time and peak memory; ``day_zones``: the same weekday from its
+  coordinates and from the zone-level Parquet TLC would publish for it (each end's taxi zone),
+  side by side, four methods; ``month_zones``: the month of ``month`` from its zone-level files;
 - ``replay``: driving speeds tuned with SUMO in the loop (``sumo-config``) on the June 2016
   burst, 21:00-21:30, for the ASM, SSM and RSM networks in meso and micro: the last round's
   replay against the calibrated and the recorded times, the check of the written config with plain
@@ -70,6 +72,7 @@ from sumo_scaling.core.matching import Candidates, EdgeMatcher  # noqa: E402
 from sumo_scaling.core.network import build_network, load_network  # noqa: E402
 from sumo_scaling.core.routing import Router, findroute_distance_routes  # noqa: E402
 from sumo_scaling.core.trips import read_trips  # noqa: E402
+from sumo_scaling.core.zones import TLC_ZONES, load_zone_map, zone_level_records  # noqa: E402
 from sumo_scaling.fleet.demand import resample_trips, write_trips_csv  # noqa: E402
 
 NET_DIR = ROOT / "nets" / "manhattan"
@@ -460,6 +463,53 @@ def bench_day(day_file, folds: int, tmp: Path) -> dict:
     }
 
 
+def _zone_version(coordinate_file: str | Path) -> Path:
+    """The zone-level Parquet TLC would publish today for a coordinate trip file (beside it)."""
+    path = Path(coordinate_file)
+    out = path.with_name(path.name.split(".")[0] + "_zones.parquet")
+    if not out.is_file():
+        zones = load_zone_map(TLC_ZONES)
+        records = zone_level_records(pd.read_csv(path, dtype=str), zones)
+        for col in ("tpep_pickup_datetime", "tpep_dropoff_datetime"):
+            records[col] = pd.to_datetime(records[col])
+        records["trip_distance"] = records.trip_distance.astype(float)
+        records.to_parquet(out, index=False)
+    return out
+
+
+def bench_day_zones(day_file, folds: int, tmp: Path) -> dict:
+    """The dense weekday end to end from its coordinates and from its zone-level version, one
+    after the other: wall time and memory of each, and their ratios."""
+    rows = {}
+    for kind, trips in (("coordinates", day_file), ("zones", _zone_version(day_file))):
+        wall, memory, summary = _calibrate_cli(
+            [str(trips)],
+            tmp / f"day_{kind}_{folds}",
+            "--methods",
+            "mfm,ssm,asm,rsm",
+            "--folds",
+            str(folds),
+        )
+        rows[kind] = {
+            "wall_s": round(wall, 1),
+            **memory,
+            "trips_used": summary["n_trips_used"],
+            "timings_s": summary["timings_s"],
+            "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
+        }
+        print("day_zones", folds, kind, rows[kind], flush=True)
+    c, z = rows["coordinates"], rows["zones"]
+    return {
+        "folds": folds,
+        **rows,
+        "zones_over_coordinates": {
+            "wall": round(z["wall_s"] / c["wall_s"], 3),
+            "peak_pss": round(z["peak_pss_gib"] / c["peak_pss_gib"], 3),
+            "peak_rss": round(z["peak_rss_gib"] / c["peak_rss_gib"], 3),
+        },
+    }
+
+
 def _weekday_files(tmp: Path, days: int, trips_per_day: int) -> list[str]:
     """One synthetic weekday file per day of March 2016's first ``days`` weekdays, drawn from the
     March sample with 150 m jitter (most trips of a dense period with an OD pair of their own)."""
@@ -493,10 +543,15 @@ def bench_workload(
     cluster: str = "",
     methods: str = "mfm,ssm,asm,rsm",
     folds: int = 5,
+    zones: bool = False,
 ) -> dict:
-    """Synthetic weekdays calibrated end to end, periods by ``pool``."""
+    """Synthetic weekdays calibrated end to end, periods by ``pool`` (``zones``: from the
+    zone-level version of their files)."""
     files = _weekday_files(tmp, days, trips_per_day)
-    out = tmp / f"workload_{days}_{pool}_{cluster.replace(':', '')}_{methods}_{folds}"
+    if zones:
+        files = [str(_zone_version(f)) for f in files]
+    kind = "_zones" if zones else ""
+    out = tmp / f"workload_{days}_{pool}_{cluster.replace(':', '')}_{methods}_{folds}{kind}"
     options = ["--pool", pool, "--folds", str(folds), "--methods", methods]
     options += ["--cluster", cluster] if cluster else []
     wall, memory, summary = _calibrate_cli(files, out, *options)
@@ -507,6 +562,7 @@ def bench_workload(
         "methods": methods,
         "folds": folds,
         "cluster": cluster or "local processes",
+        "input": "zone-level" if zones else "coordinates",
         "rows": summary["n_trips_read"],
         "trips_used": summary["n_trips_used"],
         "periods": summary["n_periods"],
@@ -734,7 +790,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(args.data_dir or d)
         tmp.mkdir(parents=True, exist_ok=True)
-        calibration = {"match", "route", "fit", "day"} & set(sections)
+        calibration = {"match", "route", "fit", "day", "day_zones"} & set(sections)
         day_file = _day_file(tmp, args.day_trips) if calibration else None
         trips = read_trips(day_file, net, BOUNDARY)[0] if {"match", "route"} & calibration else None
         if "match" in sections:
@@ -757,6 +813,7 @@ def main() -> None:
             "month": (*month, ""),
             "month_cluster": (*month, args.cluster),
             "month_volume": (*month, "", "mfm,ssm,rsm", 0),
+            "month_zones": (*month, "", "mfm,ssm,asm,rsm", 5, True),
         }
         for name, (days, n, pool, *rest) in workloads.items():
             if name in sections:
@@ -766,6 +823,11 @@ def main() -> None:
         if "replay_held_out" in sections:
             result["replay_held_out"] = _gauged(
                 result, "replay_held_out", bench_replay_held_out, tmp
+            )
+        if "day_zones" in sections:
+            folds = [int(f) for f in args.day_folds.split(",")]
+            result["day_zones"] = _gauged(
+                result, "day_zones", lambda: [bench_day_zones(day_file, f, tmp) for f in folds]
             )
         if "day" in sections:
             folds = [int(f) for f in args.day_folds.split(",")]
@@ -837,13 +899,21 @@ def print_table(result: dict) -> None:
             f"| weekday {d['rows']:,} rows ({d['trips_used']:,} used), {d['folds']} folds | "
             f"{d['wall_s']} s, peak {d['peak_rss_gib']} GiB (tree {d.get('peak_pss_gib')} GiB) |"
         )
-    for name in ("paper", "month", "month_cluster", "month_volume"):
+    for d in result.get("day_zones", []):
+        c, z, r = d["coordinates"], d["zones"], d["zones_over_coordinates"]
+        print(
+            f"| weekday from coordinates / from zones, {d['folds']} folds, 4 methods | "
+            f"{c['wall_s']} / {z['wall_s']} s ({r['wall']}x), tree {c['peak_pss_gib']} / "
+            f"{z['peak_pss_gib']} GiB ({r['peak_pss']}x) |"
+        )
+    for name in ("paper", "month", "month_cluster", "month_volume", "month_zones"):
         if name in result:
             w = result[name]
             print(
                 f"| {name}: {w['days']} x {w['trips_per_day']:,} trips, --pool {w['pool']}, "
                 f"{w['periods']} periods, {w.get('methods', 'mfm,ssm,asm,rsm')}, "
-                f"{w.get('folds', 5)} folds, {w['cluster']} | {w['wall_s']} s, "
+                f"{w.get('folds', 5)} folds, {w['cluster']}, {w.get('input', 'coordinates')} | "
+                f"{w['wall_s']} s, "
                 f"peak {w['peak_rss_gib']} GiB (tree {w.get('peak_pss_gib')} GiB) |"
             )
     for section, ran in result.get("ran_on", {}).items():

@@ -30,9 +30,10 @@ sys.path.insert(0, str(ROOT))
 from sumo_scaling.calibration.outputs import write_outputs  # noqa: E402
 from sumo_scaling.calibration.pipeline import calibrate  # noqa: E402
 from sumo_scaling.calibration.scoring import evaluate_weights  # noqa: E402
-from sumo_scaling.core.layouts import TLC_2016_COLUMNS  # noqa: E402
+from sumo_scaling.core.network import load_network  # noqa: E402
 from sumo_scaling.core.weights import weight_file_name  # noqa: E402
-from sumo_scaling.core.zones import TLC_ZONES, load_zone_map  # noqa: E402
+from sumo_scaling.core.zone_placement import points_for  # noqa: E402
+from sumo_scaling.core.zones import TLC_ZONES, load_zone_map, zone_level_records  # noqa: E402
 from sumo_scaling.scenario import load_scenario  # noqa: E402
 
 SCENARIOS = {
@@ -49,26 +50,13 @@ PLACEMENTS = {
     "distance64": {"zone_placement": "distance", "zone_points": 64},
     "distance_w50": {"zone_placement": "distance", "zone_window_m": 50.0},
     "distance_w250": {"zone_placement": "distance", "zone_window_m": 250.0},
+    "density": {"zone_placement": "distance"},  # points drawn where the train half's ends are
 }
 
 
 def zone_file(coordinate_csv: pd.DataFrame, path: Path) -> Path:
     """The zone-level file TLC would have published for coordinate trips."""
-    zones = load_zone_map(TLC_ZONES)
-    c = TLC_2016_COLUMNS
-    out = pd.DataFrame(
-        {
-            "tpep_pickup_datetime": coordinate_csv[c["pickup_time"]],
-            "tpep_dropoff_datetime": coordinate_csv[c["dropoff_time"]],
-            "trip_distance": coordinate_csv[c["distance_mi"]],
-        }
-    )
-    for end, prefix in (("pickup", "PU"), ("dropoff", "DO")):
-        lon = pd.to_numeric(coordinate_csv[c[f"{end}_lon"]], errors="coerce").to_numpy(float)
-        lat = pd.to_numeric(coordinate_csv[c[f"{end}_lat"]], errors="coerce").to_numpy(float)
-        found = zones.zone_of(np.nan_to_num(lon), np.nan_to_num(lat))
-        out[f"{prefix}LocationID"] = np.where(found >= 0, found, 264)
-    out.to_csv(path, index=False)
+    zone_level_records(coordinate_csv, load_zone_map(TLC_ZONES)).to_csv(path, index=False)
     return path
 
 
@@ -96,17 +84,26 @@ def run_scenario(
         files[half] = tmp / f"{name}_{half}.csv"
         rows.to_csv(files[half], index=False)
     files["even_zones"] = zone_file(halves["even"], tmp / f"{name}_even_zones.csv")
-    net = sc.network_file()
+    net = load_network(sc.network_file())
     runs = {"coordinates": (files["even"], config)}
     for p in placements:
         runs[f"zones/{p}"] = (
             files["even_zones"],
             replace(config, placement=replace(config.placement, **PLACEMENTS[p])),
         )
-    out = {}
+    out, ends = {}, None
     for run, (trips, cfg) in runs.items():
         clock = time.perf_counter()
-        cal = calibrate(net, trips, cfg, boundary=sc.boundary)
+        zones = None
+        if run == "zones/density":
+            weight = (ends + 0.5) / net.length_m  # ends per metre, a little everywhere
+            zones = points_for(net, None, 32, sc.boundary, seed, edge_weight=weight)
+        cal = calibrate(net, trips, cfg, boundary=sc.boundary, zones=zones)
+        if run == "coordinates":
+            ends = sum(
+                np.bincount(net.index(cal.trips[c]), minlength=net.n_edges)
+                for c in ("origin_edge", "destination_edge")
+            )
         out_dir = tmp / name / run.replace("/", "_")
         write_outputs(cal, out_dir, plots=False)
         weights = [out_dir / weight_file_name(m) for m in methods]

@@ -131,6 +131,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         jobs=args.jobs,
         solvers=_parse_pairs(args.solver, "--solver", "METHOD=SOLVER"),
         cluster=args.cluster or "",
+        zone_times=args.zone_times,
         rsm=replace(
             _CAL.rsm,
             strength=args.rsm_strength,
@@ -495,6 +496,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--solver",
         help="METHOD=SOLVER,...: ssm=clarabel|cvxpy|lsq, asm=highs|highs-ds|highs-ipm|cvxpy",
+    )
+    p.add_argument(
+        "--zone-times",
+        action="store_true",
+        help="write zone_times_<method>.parquet for trips with coordinates too (zone-level "
+        "trips always get them)",
     )
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")

@@ -203,14 +203,3 @@ def quadrant_zones(net: Network, path: Path) -> Path:
         )
     path.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
     return path
-
-
-def zone_level(trips: pd.DataFrame, zones) -> pd.DataFrame:
-    """The zone-level rows TLC publishes for coordinate trips: tpep_ times, trip_distance and
-    each end's zone (264 outside every zone); coordinates dropped."""
-    out = trips[["VendorID", "tpep_pickup_datetime", "tpep_dropoff_datetime", "trip_distance"]]
-    out = out.copy()
-    for end, col in (("pickup", "PULocationID"), ("dropoff", "DOLocationID")):
-        found = zones.zone_of(trips[f"{end}_longitude"], trips[f"{end}_latitude"])
-        out[col] = np.where(found >= 0, found, 264)
-    return out

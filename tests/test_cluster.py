@@ -7,17 +7,19 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from synthetic import make_trips
+from synthetic import make_trips, quadrant_zones
 
 from sumo_scaling.calibration.config import CalibrationConfig
 from sumo_scaling.calibration.outputs import write_outputs
 from sumo_scaling.calibration.pipeline import calibrate
 from sumo_scaling.core.network import load_network
+from sumo_scaling.core.zones import load_zone_map, zone_level_records
 
 distributed = pytest.importorskip("distributed", reason="dask.distributed: the cluster extra")
 DASK = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
@@ -142,6 +144,25 @@ def test_a_dask_cluster_gives_the_local_runs_bytes(
         assert len(client.scheduler_info()["workers"]) == 2
     finally:
         client.close()
+
+
+def test_zone_level_trips_on_a_dask_cluster_give_the_local_runs_bytes(
+    grid_net, trips_file, scheduler, tmp_path, monkeypatch
+):
+    from sumo_scaling.core import placement
+
+    net = load_network(grid_net)
+    zones = load_zone_map(quadrant_zones(net, tmp_path / "quadrants.geojson"))
+    zone_file = tmp_path / "zone_trips.csv"
+    zone_level_records(pd.read_csv(trips_file), zones).to_csv(zone_file, index=False)
+    config = CalibrationConfig(methods=("mfm", "rsm"), folds=3, jobs=1)
+    runs = {"local": config, "dask": replace(config, cluster=scheduler)}
+    monkeypatch.setattr(placement, "CHUNK_TRIPS", 70)  # zone trips placed in 5 tasks
+    for name, cfg in runs.items():
+        cal = calibrate(net, zone_file, cfg, zones=zones)
+        write_outputs(cal, tmp_path / name, plots=False)
+    for name in ("weights_rsm.xml.gz", "trips.parquet", "zone_times_rsm.parquet"):
+        assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "local" / name).read_bytes()
 
 
 def _calibrate_cli(grid_net, trips_file, out, *options):

@@ -3,16 +3,19 @@
 import json
 import zipfile
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from synthetic import make_trips, quadrant_zones, zone_level
+from synthetic import make_trips, quadrant_zones
 
 from sumo_scaling.calibration.config import CalibrationConfig
+from sumo_scaling.calibration.outputs import write_outputs
 from sumo_scaling.calibration.pipeline import calibrate
+from sumo_scaling.calibration.zone_times import ZonePairRoutes, zone_times_table
 from sumo_scaling.cli import main
 from sumo_scaling.core.errors import InputError
 from sumo_scaling.core.geojson import inside_rings
@@ -21,7 +24,9 @@ from sumo_scaling.core.network import load_network
 from sumo_scaling.core.placement import PlacementOptions, place_trips
 from sumo_scaling.core.trips import TripFilter, file_header, read_trips
 from sumo_scaling.core.zone_placement import points_for
-from sumo_scaling.core.zones import TLC_ZONES, load_zone_map
+from sumo_scaling.core.zones import TLC_ZONES, load_zone_map, zone_level_records
+from sumo_scaling.fleet.fleetpy import export_fleetpy
+from sumo_scaling.fleet.requests import build_requests
 
 DATA = TLC_ZONES.parents[2] / "scenarios" / "data"
 TLC_ZIP = TLC_ZONES.with_name("taxi_zones.zip")
@@ -169,7 +174,7 @@ def grid_zone_trips(grid_net, tmp_path_factory):
     coords = tmp / "coords.csv"
     trips.drop(columns="true_duration_s").to_csv(coords, index=False)
     zone_csv = tmp / "zones.csv"
-    zone_level(trips, zones).to_csv(zone_csv, index=False)
+    zone_level_records(trips, zones).to_csv(zone_csv, index=False)
     return {"net": net, "zones": zones, "coords": coords, "zone_csv": zone_csv, "factor": factor}
 
 
@@ -369,3 +374,62 @@ def test_layouts_table_is_consistent():
     for la in LAYOUTS:
         assert {"pickup_time", "dropoff_time"} <= set(la.columns)
         assert la.zones or la.has_distance
+
+
+def test_zone_times_follow_the_calibrated_halves(grid_zone_trips, tmp_path):
+    """Zone pairs in the slow east (quadrants 2 and 4) take longer against free flow than in
+    the west (1 and 3); every used trip is counted once; a coordinate run writes the table on
+    request, its trips' zones found from their coordinates."""
+    g = grid_zone_trips
+    config = CalibrationConfig(methods=("mfm", "rsm"), folds=0)
+    cal = calibrate(g["net"], g["zone_csv"], config, zones=g["zones"])
+    write_outputs(cal, tmp_path / "z", plots=False)
+    rsm = pd.read_parquet(tmp_path / "z" / "zone_times_rsm.parquet")
+    assert list(rsm.columns) == [
+        "period_begin_s",
+        "origin_zone",
+        "destination_zone",
+        "travel_time_s",
+        "n_trips",
+    ]
+    assert rsm.n_trips.sum() == cal.summary["n_trips_used"]
+    assert len(rsm) == len(cal.begin_s) * 16
+    free = ZonePairRoutes.of(g["net"], cal.zone_points)
+    free_t = zone_times_table(free, g["net"].free_flow_time_s[None, :], cal.begin_s[:1], cal.trips)
+    first = rsm[rsm.period_begin_s == cal.begin_s[0]].travel_time_s.to_numpy()
+    ratio = first / free_t.travel_time_s.to_numpy()
+    pair = list(zip(free_t.origin_zone, free_t.destination_zone))
+    assert ratio[pair.index((2, 4))] > ratio[pair.index((1, 3))] + 0.25  # MFM: equal
+    coords = calibrate(g["net"], g["coords"], replace(config, zone_times=True), zones=g["zones"])
+    write_outputs(coords, tmp_path / "c", plots=False)
+    by_coords = pd.read_parquet(tmp_path / "c" / "zone_times_rsm.parquet")
+    assert by_coords.n_trips.sum() == coords.summary["n_trips_used"]
+    assert coords.summary["layout"]["name"] == "tlc-yellow-2015"
+
+
+def test_simulate_serves_zone_level_requests_with_the_zones_as_regions(
+    grid_zone_trips, grid_net, tmp_path
+):
+    g = grid_zone_trips
+    argv = ["simulate", "--net", str(grid_net), "--trips", str(g["zone_csv"])]
+    argv += ["--zones", g["zones"].path, "--fleet", "12", "--begin", "08:00", "--end", "08:40"]
+    argv += ["--speed-correction", "1", "--out", str(tmp_path / "fleet"), "-q"]
+    assert main(argv) == 0
+    kpis = json.loads((tmp_path / "fleet" / "kpis.json").read_text())
+    assert kpis["complete"] and kpis["requests"] > 0.9 * 300 * 1500 / 1800 * 0.9
+    assert kpis["served"] > 0.3 * kpis["requests"]
+    requests, _, dropped = build_requests(
+        g["net"], g["zone_csv"], 8 * 3600, 8 * 3600 + 2400, zones=g["zones"], demand_scale=2.0
+    )
+    assert len(requests) > 1.8 * kpis["requests"] * 0.9
+    assert requests.origin.nunique() > 20  # the copies drew their own ends
+
+
+def test_fleetpy_export_of_a_zone_level_calibration(grid_zone_trips, tmp_path):
+    g = grid_zone_trips
+    config = CalibrationConfig(methods=("rsm",), folds=0)
+    cal = calibrate(g["net"], g["zone_csv"], config, zones=g["zones"])
+    write_outputs(cal, tmp_path / "cal", plots=False)
+    out = export_fleetpy(tmp_path / "cal", "rsm", tmp_path / "fp", trips=True)
+    demand = pd.read_csv(next(out.parent.rglob("requests.csv")))
+    assert len(demand) == cal.summary["n_trips_used"]

@@ -29,7 +29,8 @@ class CalibrationConfig:
     folded onto one (``none``, ``weekdays``, ``all``); ``jobs``: processes that place trips and
     fit (0: one per core); ``solvers``: method -> solver, others by :data:`DEFAULT_SOLVER`;
     ``cluster``: a Dask scheduler's ``tcp://HOST:PORT`` or ``local:N`` to place and fit on
-    (``""``: local processes, as ``jobs`` says).
+    (``""``: local processes, as ``jobs`` says); ``zone_times``: write zone-to-zone times for
+    trips with coordinates too (zone-level trips always get them).
     """
 
     methods: tuple[str, ...] = METHODS
@@ -42,6 +43,7 @@ class CalibrationConfig:
     jobs: int = 0
     solvers: Mapping[str, str] = field(default_factory=dict)
     cluster: str = ""
+    zone_times: bool = False
     placement: PlacementOptions = PlacementOptions()
     rsm: RsmOptions = RsmOptions()
     trip_filter: TripFilter = TripFilter()

@@ -13,10 +13,11 @@ import numpy as np
 import pandas as pd
 
 from ..core.cluster import forked_map
-from ..core.files import write_table_parts, write_text_atomic
+from ..core.files import write_table, write_table_parts, write_text_atomic
 from ..core.progress import status
 from ..core.weights import weight_file_name, write_weight_file
 from .pipeline import Calibration
+from .zone_times import ZonePairRoutes, zone_times_table
 
 #: Periods per row group of the factor tables, and trips per row group of the trip table.
 PERIODS_PER_PART = 48
@@ -73,7 +74,14 @@ def write_outputs(
         f"write: {len(cal.config.methods)} weight files of {n_periods} periods x {n_edges} edges"
         f" ({n_periods * n_edges:,} edge times each) into {out}",
     )
-    tasks = [partial(_write_method, cal, method, out, plots) for method in cal.config.methods]
+    pair_routes = None
+    if cal.zone_points is not None:
+        status(progress, "zone times: routes between the zones' end points")
+        pair_routes = ZonePairRoutes.of(cal.network, cal.zone_points)
+    tasks = [
+        partial(_write_method, cal, method, out, plots, pair_routes)
+        for method in cal.config.methods
+    ]
     tasks.append(partial(_write_trips, cal, out))
     if plots:
         from .plots import plot_overview
@@ -91,8 +99,11 @@ def write_outputs(
     return written
 
 
-def _write_method(cal: Calibration, method: str, out: Path, plots: bool) -> dict[str, Path]:
-    """One method's weight file, factor table and (``plots``) map."""
+def _write_method(
+    cal: Calibration, method: str, out: Path, plots: bool, pair_routes: ZonePairRoutes | None
+) -> dict[str, Path]:
+    """One method's weight file, factor table, zone-to-zone times (with ``pair_routes``) and
+    (``plots``) map."""
     written = {
         f"weights_{method}": write_weight_file(
             out / weight_file_name(method),
@@ -106,6 +117,9 @@ def _write_method(cal: Calibration, method: str, out: Path, plots: bool) -> dict
             out / f"factors_{method}.parquet", factor_table_parts(cal, method)
         ),
     }
+    if pair_routes is not None:
+        table = zone_times_table(pair_routes, cal.traveltime_s(method), cal.begin_s, cal.trips)
+        written[f"zone_times_{method}"] = write_table(out / f"zone_times_{method}.parquet", table)
     if plots:
         from .plots import plot_busiest_map
 

@@ -29,8 +29,8 @@ from ..core.placement import Placement, place_chunks, rebatched, timed_chunks
 from ..core.progress import progress_bar
 from ..core.trips import ReadCounts, iter_trips, trip_layout
 from ..core.versions import package_versions
-from ..core.zone_placement import points_for, zone_summary
-from ..core.zones import ZoneMap
+from ..core.zone_placement import ZonePoints, points_for, zone_summary
+from ..core.zones import ZoneMap, as_zone_map
 from .config import CalibrationConfig, json_number
 from .evaluation import assign_folds, held_out_times, in_sample_times
 from .fitting import FitJob, FitRunner, fit_period, plan_jobs, rsm_windows, run_jobs
@@ -46,6 +46,8 @@ class Calibration:
     ``factors[method]`` and ``observed`` have shape (periods, edges); period ``i`` begins at
     ``begin_s[i]`` seconds after midnight of ``day``. ``route_matrix`` (trips x edges) holds the
     share of every edge each trip's route drives, row ``i`` for ``trips.iloc[i]``.
+    ``zone_points``: the zones' candidate end points (zone-level trips, or ``zone_times``),
+    with the trips' ``pickup_zone`` and ``dropoff_zone`` in ``trips``.
     """
 
     network: Network
@@ -59,6 +61,7 @@ class Calibration:
     cells: np.ndarray
     day: np.datetime64
     summary: dict
+    zone_points: ZonePoints | None = None
 
     @property
     def period_s(self) -> float:
@@ -75,7 +78,7 @@ def calibrate(
     boundary: str | Path | None = None,
     columns: Mapping[str, str] | None = None,
     progress: bool = False,
-    zones: ZoneMap | str | Path | None = None,
+    zones: ZoneMap | ZonePoints | str | Path | None = None,
 ) -> Calibration:
     """Fit per-edge, per-period travel-time factors from recorded trips.
 
@@ -96,7 +99,8 @@ def calibrate(
         Show progress on stderr.
     zones
         The zone map of zone-level trips (a :class:`~sumo_scaling.core.zones.ZoneMap` or its
-        file; default: TLC's taxi zones, shipped).
+        file; default: TLC's taxi zones, shipped), or the zones' candidate points made before
+        (:func:`~sumo_scaling.core.zone_placement.points_for`).
     """
     config = config.validated()
     net = network if isinstance(network, Network) else load_network(network)
@@ -113,7 +117,7 @@ class TripInputs:
     files: Any
     boundary: str | Path | None = None
     columns: Mapping[str, str] | None = None
-    zones: ZoneMap | str | Path | None = None
+    zones: ZoneMap | ZonePoints | str | Path | None = None
 
 
 def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration:
@@ -174,6 +178,7 @@ def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration
         edges.cell_ij,
         read["day"],
         summary,
+        read.get("zone_points"),
     )
 
 
@@ -184,11 +189,18 @@ def read_and_place(
     are read, with their period's begin (``period_begin_s``); and what reading them counted
     (rows, drops, layout, zones, day, timings)."""
     layout, _ = trip_layout(inputs.files, inputs.columns)
-    zones = None
-    if layout.zones:
+    zones, zone_map, zones_s = None, inputs.zones, {}
+    if isinstance(zone_map, ZonePoints) and (layout.zones or config.zone_times):
+        if not layout.zones:
+            raise InputError("zone times of trips with coordinates need a zone map, not points")
+        zones = zone_map
+    elif layout.zones or config.zone_times:
+        clock = time.perf_counter()
+        zone_map = as_zone_map(zone_map)
         zones = points_for(
-            net, inputs.zones, config.placement.zone_points, inputs.boundary, config.seed, progress
+            net, zone_map, config.placement.zone_points, inputs.boundary, config.seed, progress
         )
+        zones_s["zones"] = time.perf_counter() - clock
     counts = ReadCounts()
     if config.pool == "weekdays":
         counts.dropped["outside_pool_days"] = 0
@@ -220,7 +232,7 @@ def read_and_place(
             config.placement,
             config.trip_filter,
             workers,
-            zones=zones,
+            zones=zones if layout.zones else None,
         )
     if placed is None or placed.trips.empty:
         raise InputError(
@@ -232,12 +244,18 @@ def read_and_place(
         placed.trips.pickup_time.to_numpy(), config.period_min, config.pool, day
     )
     placed.trips["period_begin_s"] = begin
-    timings = {"read": read_s[0], **placed.timings_s}
+    if config.zone_times and not layout.zones:  # coordinate trips' zones, for zone times
+        for end in ("pickup", "dropoff"):
+            t = placed.trips
+            found = zone_map.zone_of(t[f"{end}_lon"].to_numpy(), t[f"{end}_lat"].to_numpy())
+            t[f"{end}_zone"] = np.where(found >= 0, found, 264)
+    timings = {"read": read_s[0], **zones_s, **placed.timings_s}
     return placed, {
         "n_read": counts.n_read,
         "dropped": counts.dropped,
         "layout": {"name": layout.name, "description": layout.description},
         **({"zones": zone_summary(zones, config.placement, layout)} if zones else {}),
+        "zone_points": zones,
         "day": day,
         "timings_s": timings,
     }

@@ -83,10 +83,12 @@ def zone_points(
     boundary: list[np.ndarray] | None = None,
     seed: int = 0,
     progress: bool = False,
+    edge_weight: np.ndarray | None = None,
 ) -> ZonePoints:
     """Up to ``per_zone`` candidate points in each zone of ``zones``, drawn without replacement
-    by length from the 20 m shape pieces of passenger edges whose middle lies in the zone (and
-    in the ``boundary`` rings), and the route distances between all of them."""
+    by length (times ``edge_weight`` per edge, such as where pickups happen, if given) from the
+    20 m shape pieces of passenger edges whose middle lies in the zone (and in the ``boundary``
+    rings), and the route distances between all of them."""
     from .geojson import inside_rings
 
     edge, p0, p1, off0 = net.shape_pieces(20.0)
@@ -118,7 +120,10 @@ def zone_points(
         pieces = order[bounds[z] : bounds[z + 1]]
         if len(pieces) == 0:
             continue
-        w = piece_m[pieces] / piece_m[pieces].sum()
+        w = piece_m[pieces] * (1.0 if edge_weight is None else edge_weight[edge[pieces]])
+        if not w.sum() > 0:
+            w = piece_m[pieces]
+        w = w / w.sum()
         k = min(per_zone, int(np.count_nonzero(w)))
         chosen = np.sort(rng.choice(pieces, size=k, replace=False, p=w))
         at = z * per_zone + np.arange(k)
@@ -127,7 +132,7 @@ def zone_points(
         out_pos[at] = np.minimum((off0[chosen] + piece_m[chosen] / 2) * scale[edge[chosen]], length)
         out_xy[at] = mid[chosen]
         count[z] = k
-        middle = np.average(mid[pieces], axis=0, weights=w)
+        middle = np.average(mid[pieces], axis=0, weights=piece_m[pieces])
         centre[z] = at[np.argmin(np.hypot(*(mid[chosen] - middle).T))]
     status(
         progress,
@@ -277,15 +282,16 @@ def points_for(
     boundary: str | Path | None = None,
     seed: int = 0,
     progress: bool = False,
+    edge_weight: np.ndarray | None = None,
 ) -> ZonePoints:
     """:func:`zone_points` of a zone map, a zone file, or (None) TLC's shipped taxi zones."""
     from .geojson import load_boundary
-    from .zones import TLC_ZONES, describe, load_zone_map
+    from .zones import as_zone_map, describe
 
-    zone_map = zones if isinstance(zones, ZoneMap) else load_zone_map(zones or TLC_ZONES)
+    zone_map = as_zone_map(zones)
     status(progress, describe(zone_map))
     rings = load_boundary(boundary) if boundary is not None else None
-    points = zone_points(net, zone_map, per_zone, rings, seed, progress)
+    points = zone_points(net, zone_map, per_zone, rings, seed, progress, edge_weight)
     return replace(points, source=zone_map.path)
 
 

@@ -109,6 +109,11 @@ def load_zone_map(path: str | Path, id_property: str = ID_PROPERTY) -> ZoneMap:
     return ZoneMap(str(path), ids, rings, merged)
 
 
+def as_zone_map(zones: ZoneMap | str | Path | None) -> ZoneMap:
+    """A zone map, read from its file where ``zones`` is one; None: TLC's taxi zones."""
+    return zones if isinstance(zones, ZoneMap) else load_zone_map(zones or TLC_ZONES)
+
+
 def _integer_id(value) -> int | None:
     if isinstance(value, bool):
         return None
@@ -253,10 +258,27 @@ def _to_lonlat(path: Path, shapes: list[list[np.ndarray]], wkt: str) -> list[lis
     return out
 
 
-def zone_of_trips(zones: ZoneMap, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
-    """:meth:`ZoneMap.zone_of` as TLC codes it: 264 (unknown) where a point is in no zone."""
-    found = zones.zone_of(lon, lat)
-    return np.where(found >= 0, found, 264)
+def zone_level_records(records, zones: ZoneMap):
+    """The rows TLC publishes since 2016-07 for trip records of its 2016 coordinate layout:
+    ``tpep_`` times and ``trip_distance`` as they are, each end's zone ID (``PULocationID``,
+    ``DOLocationID``; 264, TLC's unknown, outside every zone), coordinates dropped."""
+    import pandas as pd
+
+    from .layouts import TLC_2016_COLUMNS as c
+
+    out = pd.DataFrame(
+        {
+            "tpep_pickup_datetime": records[c["pickup_time"]],
+            "tpep_dropoff_datetime": records[c["dropoff_time"]],
+            "trip_distance": records[c["distance_mi"]],
+        }
+    )
+    for end, column in (("pickup", "PULocationID"), ("dropoff", "DOLocationID")):
+        lon = pd.to_numeric(records[c[f"{end}_lon"]], errors="coerce").to_numpy(float)
+        lat = pd.to_numeric(records[c[f"{end}_lat"]], errors="coerce").to_numpy(float)
+        found = zones.zone_of(np.nan_to_num(lon), np.nan_to_num(lat))
+        out[column] = np.where(found >= 0, found, 264)
+    return out
 
 
 def describe(zones: ZoneMap) -> str:
