@@ -18,12 +18,14 @@ from .calibration.config import CalibrationConfig
 from .calibration.outputs import factor_table, write_outputs
 from .calibration.pipeline import Calibration, calibrate
 from .calibration.rsm import RsmOptions
+from .calibration.scoring import evaluate_weights
 from .core.errors import InputError
 from .core.layouts import TLC_2016_COLUMNS
 from .core.network import Network, build_network, load_network
 from .core.placement import PlacementOptions
 from .core.trips import TripFilter, read_trips
 from .core.weights import TravelTimes
+from .core.zones import load_zone_map
 from .fleet.fleetpy import export_fleetpy, write_fleetpy
 from .fleet.operator import OperatorParams
 from .fleet.requests import build_requests
@@ -47,10 +49,12 @@ __all__ = [
     "build_network",
     "build_requests",
     "calibrate",
+    "evaluate_weights",
     "export_fleetpy",
     "factor_table",
     "load_network",
     "load_scenario",
+    "load_zone_map",
     "read_trips",
     "run_scenario",
     "simulate",

@@ -139,7 +139,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
             smoothing=args.rsm_smoothing,
         ),
         placement=replace(
-            _CAL.placement, zone_placement=args.zone_placement, zone_points=args.zone_points
+            _CAL.placement,
+            zone_placement=args.zone_placement,
+            zone_points=args.zone_points,
+            zone_routes=args.zone_routes,
         ),
         trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
     )
@@ -164,7 +167,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
         pool=args.pool,
         seed=args.seed,
         placement=replace(
-            _CAL.placement, zone_placement=args.zone_placement, zone_points=args.zone_points
+            _CAL.placement,
+            zone_placement=args.zone_placement,
+            zone_points=args.zone_points,
+            zone_routes=args.zone_routes,
         ),
         trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
     )
@@ -405,6 +411,12 @@ def _add_zone_placement(p: argparse.ArgumentParser) -> None:
         type=int,
         default=_CAL.placement.zone_points,
         help="candidate end points per zone",
+    )
+    p.add_argument(
+        "--zone-routes",
+        type=int,
+        default=_CAL.placement.zone_routes,
+        help="candidate routes per trip whose weighted mean is its row (--zone-placement soft)",
     )
 
 

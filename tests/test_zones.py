@@ -207,6 +207,14 @@ def test_distance_placement_puts_ends_in_their_zones_at_the_meter(grid_zone_trip
     whole = p.trips.set_index("source_row").loc[q.trips.source_row]
     assert (whole.origin_edge.to_numpy() == q.trips.origin_edge.to_numpy()).all()
     np.testing.assert_array_equal(whole.destination_pos_m.to_numpy(), q.trips.destination_pos_m)
+    # trips alike draw alike: copies of the trips at other rows take the same ends...
+    twins = trips.assign(source_row=trips.source_row + 10**9)
+    t = place_trips(net, twins, Counter(), PlacementOptions(), zones=points).trips
+    assert (t.origin_edge.to_numpy() == p.trips.origin_edge.to_numpy()).all()
+    # ...unless each trip draws its own
+    own = place_trips(net, twins, Counter(), PlacementOptions(zone_draw_m=0.0), zones=points).trips
+    first = p.trips.set_index("source_row").origin_edge.loc[own.source_row - 10**9]
+    assert (first.to_numpy() != own.origin_edge.to_numpy()).mean() > 0.3
 
 
 def test_zone_level_calibration_finds_the_slow_half(grid_zone_trips):
@@ -432,4 +440,35 @@ def test_fleetpy_export_of_a_zone_level_calibration(grid_zone_trips, tmp_path):
     write_outputs(cal, tmp_path / "cal", plots=False)
     out = export_fleetpy(tmp_path / "cal", "rsm", tmp_path / "fp", trips=True)
     demand = pd.read_csv(next(out.parent.rglob("requests.csv")))
-    assert len(demand) == cal.summary["n_trips_used"]
+    # a request whose pickup and drop-off go to one FleetPy node is left out of the export
+    assert 0.98 * cal.summary["n_trips_used"] <= len(demand) <= cal.summary["n_trips_used"]
+
+
+def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_path):
+    """TLC's whole January 2024 green-taxi Parquet, as the shipped scenario reads it."""
+    from sumo_scaling.scenario import load_scenario
+
+    sc = load_scenario(DATA.parent / "manhattan-2024-01-green.toml")
+    assert sc.zones is not None and len(sc.zones) == 263
+    out = tmp_path / "green"
+    argv = ["calibrate", "--net", str(manhattan_net), "--trips", str(sc.trip_files[0])]
+    argv += ["--methods", "mfm", "--folds", "0", "--pool", "weekdays", "--out", str(out), "-q"]
+    argv += ["--boundary", str(sc.boundary), "--no-plots"]
+    assert main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["layout"]["name"] == "tlc-green-zones"
+    assert summary["n_trips_read"] == 56_551
+    dropped = summary["dropped"]
+    assert dropped["zone_outside_network"] > 10_000  # Bronx, Brooklyn, Queens
+    assert dropped["unknown_zone"] > 0 and dropped["outside_pool_days"] > 5_000
+    assert 20_000 < summary["n_trips_used"] < 30_736  # of the trips within Manhattan zones
+    assert summary["zones"]["zones_on_network"] >= 60
+    factors = pd.read_parquet(out / "factors_mfm.parquet")
+    daytime = factors[(factors.period_begin_s >= 8 * 3600) & (factors.period_begin_s < 18 * 3600)]
+    assert daytime.factor.min() > 1.2  # a city day is slower than free flow
+    times = pd.read_parquet(out / "zone_times_mfm.parquet")
+    lookup = pd.read_csv(TLC_ZONES.with_name("taxi_zone_lookup.csv"))
+    manhattan = lookup.LocationID[lookup.Borough == "Manhattan"]
+    in_manhattan = times.origin_zone.isin(manhattan) & times.destination_zone.isin(manhattan)
+    assert times.n_trips[in_manhattan].sum() > 0.99 * summary["n_trips_used"]  # edge slivers
+    assert times.n_trips.sum() > 0.999 * summary["n_trips_used"]  # pairs with a sampled route

@@ -78,7 +78,7 @@ class CalibrationConfig:
         for name in ("zone_points", "zone_routes"):
             if getattr(self.placement, name) < 1:
                 raise InputError(f"{name} must be at least 1, got {getattr(self.placement, name)}")
-        for name in ("zone_window_m", "zone_max_gap_m"):
+        for name in ("zone_window_m", "zone_max_gap_m", "zone_draw_m"):
             if not getattr(self.placement, name) >= 0:
                 raise InputError(
                     f"{name} must be non-negative, got {getattr(self.placement, name)}"

@@ -21,39 +21,50 @@ from ..core.zone_placement import ZonePoints
 POINTS_PER_ZONE = 8
 
 
+#: Origin zones whose routes are built at once (bounds the memory of the routes in flight).
+ZONES_PER_BLOCK = 8
+
+
 @dataclass(frozen=True)
 class ZonePairRoutes:
-    """Routes between the sampled end points of every zone pair: ``pair`` (routes) numbers the
-    zone pair ``origin_zone[pair] -> destination_zone[pair]`` of each row of ``routes``
-    (routes x edges, the share of every edge driven)."""
+    """The mean route of every zone pair ``origin_zone[k] -> destination_zone[k]``: row ``k`` of
+    ``routes`` (zone pairs x edges) is the share of every edge driven, averaged over the
+    shortest-distance routes between the pair's sampled end points. A zone pair's time at edge
+    times ``t`` is ``routes[k] @ t``, the mean of its routes' times."""
 
     origin_zone: np.ndarray
     destination_zone: np.ndarray
-    pair: np.ndarray
     routes: sp.csr_matrix
 
     @classmethod
     def of(cls, net: Network, points: ZonePoints, per_zone: int = POINTS_PER_ZONE):
-        per = points.per_zone
+        per, n = points.per_zone, points.n_zones
         slot = np.arange(min(per_zone, per))
-        point = (np.arange(points.n_zones)[:, None] * per + slot[None, :]).ravel()
+        point = (np.arange(n)[:, None] * per + slot[None, :]).ravel()
         point = point[points.edge[point] >= 0]
-        a, b = np.repeat(point, len(point)), np.tile(point, len(point))
-        dist = points.distance_m[a, b].astype(float)
-        keep = np.isfinite(dist)
-        a, b, dist = a[keep], b[keep], dist[keep]
-        routes = Router(net).paths(
-            points.edge[a], points.pos_m[a], points.edge[b], points.pos_m[b], dist
-        )
-        n = points.n_zones
-        pair = (a // per) * n + b // per
-        pairs = np.unique(pair)
-        return cls(
-            points.ids[pairs // n],
-            points.ids[pairs % n],
-            np.searchsorted(pairs, pair),
-            routes.matrix(net.n_edges),
-        )
+        router = Router(net)
+        blocks, pairs = [], []
+        for first in range(0, n, ZONES_PER_BLOCK):
+            origin = point[(point // per >= first) & (point // per < first + ZONES_PER_BLOCK)]
+            a, b = np.repeat(origin, len(point)), np.tile(point, len(origin))
+            dist = points.distance_m[a, b].astype(float)
+            keep = np.isfinite(dist)
+            a, b, dist = a[keep], b[keep], dist[keep]
+            if len(a) == 0:
+                continue
+            routes = router.paths(
+                points.edge[a], points.pos_m[a], points.edge[b], points.pos_m[b], dist
+            ).matrix(net.n_edges)
+            pair = (a // per) * n + b // per
+            uniq, inv = np.unique(pair, return_inverse=True)
+            mean = sp.csr_matrix(
+                (1.0 / np.bincount(inv)[inv], (inv, np.arange(len(a)))), (len(uniq), len(a))
+            )
+            blocks.append((mean @ routes).tocsr())
+            pairs.append(uniq)
+        pair = np.concatenate(pairs) if pairs else np.zeros(0, np.int64)
+        routes = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((0, net.n_edges))
+        return cls(points.ids[pair // n], points.ids[pair % n], routes)
 
 
 def zone_times_table(
@@ -68,9 +79,7 @@ def zone_times_table(
     pair and period."""
     r = pair_routes
     n_pairs = len(r.origin_zone)
-    per_pair = np.bincount(r.pair, minlength=n_pairs)
-    times = (r.routes @ traveltime_s.T).T  # periods x routes
-    mean = np.vstack([np.bincount(r.pair, row, n_pairs) / per_pair for row in times])
+    mean = np.asarray(r.routes @ traveltime_s.T).T  # periods x zone pairs
     counts = np.zeros((len(begin_s), n_pairs), np.int64)
     index = pd.MultiIndex.from_arrays([r.origin_zone, r.destination_zone])
     at = index.get_indexer(pd.MultiIndex.from_arrays([trips.pickup_zone, trips.dropoff_zone]))

@@ -36,7 +36,8 @@ class PlacementOptions:
     route is within ``zone_window_m`` of the meter, else the closest within
     ``zone_max_gap_m``; ``soft``: ``zone_routes`` such pairs, the trip's row their mean
     weighted by a Gaussian of their gap to the meter of width ``zone_window_m``; ``uniform``;
-    ``centroid``), see :mod:`.zone_placement`.
+    ``centroid``), see :mod:`.zone_placement`. Trips of one zone pair whose meters fall in one
+    ``zone_draw_m`` bucket draw alike (0: each trip its own draw).
     """
 
     candidates: int = 4
@@ -47,6 +48,7 @@ class PlacementOptions:
     zone_window_m: float = 100.0
     zone_max_gap_m: float = 500.0
     zone_routes: int = 4
+    zone_draw_m: float = 200.0
 
 
 @dataclass(frozen=True)
@@ -216,6 +218,7 @@ def _route_zone_trips(
         options.zone_window_m,
         options.zone_max_gap_m,
         draws=options.zone_routes if soft else 1,
+        draw_m=options.zone_draw_m,
     )
     timings = {"match": time.perf_counter() - clock}
     clock = time.perf_counter()

@@ -13,7 +13,9 @@ zones' points:
 - ``uniform``: any pair, at random (files without a distance are placed so);
 - ``centroid``: the point nearest each zone's centre (the naive baseline).
 
-Draws are a hash of the seed and the trip's ``source_row``, so a trip is placed the same way
+Draws are a hash of the seed and, for ``distance`` and ``soft``, the trip's zone pair and its
+meter's bucket of ``draw_m`` (trips alike draw alike: the same points where their meters
+match, fewer distinct routes), else its ``source_row``; so a trip is placed the same way
 whatever chunk, piece or process it is placed in.
 """
 
@@ -186,6 +188,7 @@ def choose_points(
     window_m: float = 100.0,
     max_gap_m: float = 500.0,
     draws: int = 1,
+    draw_m: float = 200.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``draws`` candidate point pairs of every trip (arrays of shape (trips, draws); -1 where
     the trip is dropped) and their route distances. Counts ``unknown_zone``,
@@ -217,8 +220,9 @@ def choose_points(
         sorted_d = np.take_along_axis(block, order, axis=1)
         valid = np.isfinite(sorted_d).sum(axis=1)
         by_meter = method != "uniform" and np.isfinite(metered).any()
+        key = _draw_keys(pairs, metered, draw_m) if by_meter and draw_m > 0 else source
         for k in range(draws):
-            u = _draws(source, points.seed, k)
+            u = _draws(key, points.seed, k)
             if by_meter:
                 pick = _within_window(sorted_d, inv, metered, valid, u, window_m, max_gap_m)
             else:
@@ -236,6 +240,12 @@ def choose_points(
     dropped["unroutable"] += int((~reached[rows].any(axis=1) & ~no_match).sum())
     a[~reached], b[~reached] = -1, -1
     return a, b, dist
+
+
+def _draw_keys(pairs: np.ndarray, metered_m: np.ndarray, draw_m: float) -> np.ndarray:
+    """One key per zone pair and ``draw_m`` bucket of the meter (non-negative int64)."""
+    bucket = np.floor(np.nan_to_num(metered_m, nan=0.0) / draw_m).astype(np.int64)
+    return pairs.astype(np.int64) * (1 << 24) + np.clip(bucket, 0, (1 << 24) - 1)
 
 
 def _pair_blocks(points: ZonePoints, zo: np.ndarray, zd: np.ndarray) -> np.ndarray:
@@ -307,4 +317,5 @@ def zone_summary(points: ZonePoints, options, layout) -> dict:
         "placement": placement if layout.has_distance else "uniform (the files have no distance)",
         "window_m": options.zone_window_m,
         "max_gap_m": options.zone_max_gap_m,
+        "draw_m": options.zone_draw_m,
     }
