@@ -105,6 +105,16 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"outputs in {out}")
 
 
+def _zone_options(args: argparse.Namespace):
+    """The placement options with the zone flags' values."""
+    return replace(
+        _CAL.placement,
+        zone_placement=args.zone_placement,
+        zone_points=args.zone_points,
+        zone_routes=args.zone_routes,
+    )
+
+
 def _zone_map(args: argparse.Namespace):
     """The zone map the arguments name (read now, so that a bad file is reported first), or
     None for TLC's shipped taxi zones."""
@@ -138,12 +148,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
             huber_s=args.rsm_huber_s,
             smoothing=args.rsm_smoothing,
         ),
-        placement=replace(
-            _CAL.placement,
-            zone_placement=args.zone_placement,
-            zone_points=args.zone_points,
-            zone_routes=args.zone_routes,
-        ),
+        placement=_zone_options(args),
         trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
     )
     cal = calibrate(
@@ -166,12 +171,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
         _CAL,
         pool=args.pool,
         seed=args.seed,
-        placement=replace(
-            _CAL.placement,
-            zone_placement=args.zone_placement,
-            zone_points=args.zone_points,
-            zone_routes=args.zone_routes,
-        ),
+        placement=_zone_options(args),
         trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
     )
     evaluation = evaluate_weights(

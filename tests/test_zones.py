@@ -453,8 +453,10 @@ def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_pat
     out = tmp_path / "green"
     argv = ["calibrate", "--net", str(manhattan_net), "--trips", str(sc.trip_files[0])]
     argv += ["--methods", "mfm", "--folds", "0", "--pool", "weekdays", "--out", str(out), "-q"]
-    argv += ["--boundary", str(sc.boundary), "--no-plots"]
+    argv += ["--boundary", str(sc.boundary)]
     assert main(argv) == 0
+    for figure in ("distances.png", "error_ranges.png", "map_mfm.png"):
+        assert (out / figure).stat().st_size > 10_000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["layout"]["name"] == "tlc-green-zones"
     assert summary["n_trips_read"] == 56_551
