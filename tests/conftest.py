@@ -13,6 +13,16 @@ from synthetic import geo_grid  # noqa: E402
 from sumo_scaling.core.network import build_network  # noqa: E402
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--all", action="store_true", help="run the slow tests too (as .ci/run)")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "slow: a test of minutes, left out of plain `pytest`")
+    if config.getoption("all"):
+        config.option.markexpr = ""
+
+
 @pytest.fixture(scope="session")
 def root() -> Path:
     return ROOT

@@ -203,6 +203,7 @@ def test_bad_input_gives_one_line_and_exit_2(midtown_net, midtown_trips, tmp_pat
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_june_burst_scenario(root, tmp_path):
     proc = cli(
         "run", root / "scenarios/manhattan-2016-06-09.toml", "--out", tmp_path / "june", "-q"
@@ -234,6 +235,7 @@ def test_june_burst_scenario(root, tmp_path):
         assert last[med]["median_s"] <= first[med]["median_s"]
 
 
+@pytest.mark.slow
 def test_march_typical_weekday_scenario(root, tmp_path):
     proc = cli("run", root / "scenarios/manhattan-2016-03.toml", "--out", tmp_path / "march", "-q")
     assert proc.returncode == 0, proc.stderr
@@ -265,6 +267,7 @@ def test_malformed_key_value_options(midtown_net, midtown_trips, tmp_path):
         _assert_clean_error(proc, option, "expects")
 
 
+@pytest.mark.slow
 def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
     proc = cli(
         "calibrate",

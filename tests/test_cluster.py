@@ -22,6 +22,7 @@ from sumo_scaling.core.network import load_network
 from sumo_scaling.core.zones import load_zone_map, zone_level_records
 
 distributed = pytest.importorskip("distributed", reason="dask.distributed: the cluster extra")
+pytestmark = pytest.mark.slow  # real schedulers and workers
 DASK = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
 OUTPUTS = ("weights_mfm.xml.gz", "weights_ssm.xml.gz", "weights_rsm.xml.gz", "trips.parquet")
 

@@ -92,6 +92,7 @@ def test_fleetpy_loads_the_export_with_the_weight_files_times(calibration, tmp_p
     assert list(scenarios.op_fleet_composition) == ["sumo_scaling_taxi:5", "sumo_scaling_taxi:9"]
 
 
+@pytest.mark.slow
 def test_export_is_atomic_and_refuses_a_foreign_folder(calibration, tmp_path):
     out = tmp_path / "net"
     cmd = [sys.executable, "-m", "sumo_scaling.cli", "export", "fleetpy"]

@@ -143,6 +143,7 @@ def _sumo_config(calibration, out, *extra):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["--meso", "--micro"])
 def test_sumo_config_drives_plain_sumo_at_the_calibrated_times(calibration, tmp_path, mode):
     out = tmp_path / "cfg"

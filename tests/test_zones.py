@@ -4,6 +4,7 @@ import json
 import zipfile
 from collections import Counter
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -28,8 +29,9 @@ from sumo_scaling.core.zones import TLC_ZONES, load_zone_map, zone_level_records
 from sumo_scaling.fleet.fleetpy import export_fleetpy
 from sumo_scaling.fleet.requests import build_requests
 
-DATA = TLC_ZONES.parents[2] / "scenarios" / "data"
-TLC_ZIP = TLC_ZONES.with_name("taxi_zones.zip")
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "scenarios" / "data"
+TLC_ZIP = ROOT / "nets" / "nyc-taxi-zones" / "taxi_zones.zip"
 
 
 @pytest.mark.parametrize(
@@ -444,6 +446,7 @@ def test_fleetpy_export_of_a_zone_level_calibration(grid_zone_trips, tmp_path):
     assert 0.98 * cal.summary["n_trips_used"] <= len(demand) <= cal.summary["n_trips_used"]
 
 
+@pytest.mark.slow
 def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_path):
     """TLC's whole January 2024 green-taxi Parquet, as the shipped scenario reads it."""
     from sumo_scaling.scenario import load_scenario
@@ -469,7 +472,7 @@ def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_pat
     daytime = factors[(factors.period_begin_s >= 8 * 3600) & (factors.period_begin_s < 18 * 3600)]
     assert daytime.factor.min() > 1.2  # a city day is slower than free flow
     times = pd.read_parquet(out / "zone_times_mfm.parquet")
-    lookup = pd.read_csv(TLC_ZONES.with_name("taxi_zone_lookup.csv"))
+    lookup = pd.read_csv(TLC_ZIP.with_name("taxi_zone_lookup.csv"))
     manhattan = lookup.LocationID[lookup.Borough == "Manhattan"]
     in_manhattan = times.origin_zone.isin(manhattan) & times.destination_zone.isin(manhattan)
     assert times.n_trips[in_manhattan].sum() > 0.99 * summary["n_trips_used"]  # edge slivers

@@ -18,8 +18,8 @@ import numpy as np
 from .errors import InputError, require_file
 from .geojson import inside_rings, rings_of
 
-#: The TLC taxi zone map shipped with the project (263 zones, WGS84).
-TLC_ZONES = Path(__file__).resolve().parents[2] / "nets" / "nyc-taxi-zones" / "taxi_zones.geojson"
+#: TLC's taxi zone map, shipped with the package (263 zones, WGS84).
+TLC_ZONES = Path(__file__).resolve().with_name("taxi_zones.geojson")
 ID_PROPERTY = "LocationID"
 
 
