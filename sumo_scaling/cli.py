@@ -233,11 +233,13 @@ def _cmd_export_fleetpy(args: argparse.Namespace) -> None:
         drain_s=_SIM.drain_s,
         network_type=args.network_type,
     )
-    print(f"FleetPy network written to {out}")
+    if not args.quiet:
+        print(f"FleetPy network written to {out}")
     if args.install:
         files = install_into(out, args.install)
-        print(f"installed into {args.install}; run it with FleetPy's run_scenarios on")
-        print(f"  {files['constant_config']}\n  {files['scenarios']}")
+        if not args.quiet:
+            print(f"installed into {args.install}; run it with FleetPy's run_scenarios on")
+            print(f"  {files['constant_config']}\n  {files['scenarios']}")
 
 
 def _positive_ints(text: str, option: str) -> list[int]:
@@ -652,14 +654,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--install", metavar="FLEETPY_DIR", help="with --trips: also copy it into a FleetPy tree"
     )
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=_cmd_export_fleetpy)
     return parser
 
 
 def _error(message: str, bars: bool) -> None:
-    """One clean line on stderr: in a terminal the line a progress bar left is cleared, in a log
-    (``bars``: progress was shown) the message starts a line of its own."""
-    lead = ("\r\033[K" if sys.stderr.isatty() else "\n") if bars else ""
+    """One clean line on stderr: in a terminal (``bars``: progress was shown) the line a progress
+    bar left is cleared first; a log has whole lines only."""
+    lead = "\r\033[K" if bars and sys.stderr.isatty() else ""
     print(f"{lead}sumo-scaling: error: {message}", file=sys.stderr)
 
 

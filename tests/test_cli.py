@@ -342,6 +342,20 @@ def test_bad_simulate_section(tmp_path):
         _assert_clean_error(cli("run", bad), word)
 
 
+def test_progress_in_a_log_is_a_plain_line_now_and_then(monkeypatch, capsys):
+    from sumo_scaling.core import progress
+
+    monkeypatch.setattr(progress, "LOG_EVERY_S", 0.0)
+    with progress.progress_bar(True, "route", " origins", 3) as bar:  # stderr: not a terminal
+        bar.update()
+        bar.update(2)
+    assert capsys.readouterr().err == "route: 1/3 origins\nroute: 3/3 origins\n"
+    monkeypatch.setattr(progress, "LOG_EVERY_S", 3600.0)
+    with progress.progress_bar(True, "fit", " fits") as bar:
+        bar.update(5)
+    assert capsys.readouterr().err == ""
+
+
 def test_error_stands_on_its_own_line_after_progress_bars(midtown_net, tmp_path):
     header_only = tmp_path / "header.csv"
     header_only.write_text(
@@ -353,3 +367,20 @@ def test_error_stands_on_its_own_line_after_progress_bars(midtown_net, tmp_path)
     last = proc.stderr.split("\n")[-2]  # the text ends with a newline
     assert last == f"sumo-scaling: error: {header_only} holds no trip rows", proc.stderr
     assert proc.stderr.endswith(last + "\n")
+
+
+def test_every_subcommand_takes_q():
+    import argparse
+
+    from sumo_scaling.cli import build_parser
+
+    def leaves(parser):
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            yield parser
+        for sub in subs:
+            for child in sub.choices.values():
+                yield from leaves(child)
+
+    progs = [p.prog for p in leaves(build_parser()) if "-q" not in p._option_string_actions]
+    assert progs == []
