@@ -448,9 +448,10 @@ def _tree_pss_kib(pid: int) -> int:
     return total
 
 
-def bench_day(day_file, folds: int, tmp: Path) -> dict:
+def _day_run(trips, out: Path, methods: str, folds: int) -> dict:
+    """One weekday file calibrated end to end through the CLI: time, memory, counts."""
     wall, memory, summary = _calibrate_cli(
-        [str(day_file)], tmp / f"day_out_{folds}", "--methods", "mfm,ssm,asm", "--folds", str(folds)
+        [str(trips)], out, "--methods", methods, "--folds", str(folds)
     )
     return {
         "folds": folds,
@@ -461,6 +462,10 @@ def bench_day(day_file, folds: int, tmp: Path) -> dict:
         "timings_s": summary["timings_s"],
         "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
     }
+
+
+def bench_day(day_file, folds: int, tmp: Path) -> dict:
+    return _day_run(day_file, tmp / f"day_out_{folds}", "mfm,ssm,asm", folds)
 
 
 def _zone_version(coordinate_file: str | Path) -> Path:
@@ -482,21 +487,7 @@ def bench_day_zones(day_file, folds: int, tmp: Path) -> dict:
     after the other: wall time and memory of each, and their ratios."""
     rows = {}
     for kind, trips in (("coordinates", day_file), ("zones", _zone_version(day_file))):
-        wall, memory, summary = _calibrate_cli(
-            [str(trips)],
-            tmp / f"day_{kind}_{folds}",
-            "--methods",
-            "mfm,ssm,asm,rsm",
-            "--folds",
-            str(folds),
-        )
-        rows[kind] = {
-            "wall_s": round(wall, 1),
-            **memory,
-            "trips_used": summary["n_trips_used"],
-            "timings_s": summary["timings_s"],
-            "held_out_p50_s": {m: v["held_out"]["p50_s"] for m, v in summary["methods"].items()},
-        }
+        rows[kind] = _day_run(trips, tmp / f"day_{kind}_{folds}", "mfm,ssm,asm,rsm", folds)
         print("day_zones", folds, kind, rows[kind], flush=True)
     c, z = rows["coordinates"], rows["zones"]
     return {
@@ -824,13 +815,12 @@ def main() -> None:
             result["replay_held_out"] = _gauged(
                 result, "replay_held_out", bench_replay_held_out, tmp
             )
+        folds = [int(f) for f in args.day_folds.split(",")]
         if "day_zones" in sections:
-            folds = [int(f) for f in args.day_folds.split(",")]
             result["day_zones"] = _gauged(
                 result, "day_zones", lambda: [bench_day_zones(day_file, f, tmp) for f in folds]
             )
         if "day" in sections:
-            folds = [int(f) for f in args.day_folds.split(",")]
             result["day"] = _gauged(
                 result, "day", lambda: [bench_day(day_file, f, tmp) for f in folds]
             )

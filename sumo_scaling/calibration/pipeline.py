@@ -30,7 +30,7 @@ from ..core.progress import progress_bar
 from ..core.trips import ReadCounts, iter_trips, trip_layout
 from ..core.versions import package_versions
 from ..core.zone_placement import ZonePoints, points_for, zone_summary
-from ..core.zones import ZoneMap, as_zone_map
+from ..core.zones import ZoneMap, as_zone_map, zone_of_trips
 from .config import CalibrationConfig, json_number
 from .evaluation import assign_folds, held_out_times, in_sample_times
 from .fitting import FitJob, FitRunner, fit_period, plan_jobs, rsm_windows, run_jobs
@@ -194,7 +194,7 @@ def read_and_place(
         if not layout.zones:
             raise InputError("zone times of trips with coordinates need a zone map, not points")
         zones = zone_map
-    elif layout.zones or config.zone_times:
+    elif layout.zones or config.zone_times:  # the zones' points, made here
         clock = time.perf_counter()
         zone_map = as_zone_map(zone_map)
         zones = points_for(
@@ -245,10 +245,10 @@ def read_and_place(
     )
     placed.trips["period_begin_s"] = begin
     if config.zone_times and not layout.zones:  # coordinate trips' zones, for zone times
+        t = placed.trips
         for end in ("pickup", "dropoff"):
-            t = placed.trips
-            found = zone_map.zone_of(t[f"{end}_lon"].to_numpy(), t[f"{end}_lat"].to_numpy())
-            t[f"{end}_zone"] = np.where(found >= 0, found, 264)
+            lon, lat = t[f"{end}_lon"].to_numpy(), t[f"{end}_lat"].to_numpy()
+            t[f"{end}_zone"] = zone_of_trips(zone_map, lon, lat)
     timings = {"read": read_s[0], **zones_s, **placed.timings_s}
     return placed, {
         "n_read": counts.n_read,

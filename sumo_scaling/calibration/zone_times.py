@@ -16,11 +16,10 @@ import scipy.sparse as sp
 from ..core.network import Network
 from ..core.routing import Router
 from ..core.zone_placement import ZonePoints
+from .problem import average_by_key
 
 #: Candidate end points per zone whose pairs a zone pair's time is averaged over.
 POINTS_PER_ZONE = 8
-
-
 #: Origin zones whose routes are built at once (bounds the memory of the routes in flight).
 ZONES_PER_BLOCK = 8
 
@@ -56,12 +55,8 @@ class ZonePairRoutes:
                 points.edge[a], points.pos_m[a], points.edge[b], points.pos_m[b], dist
             ).matrix(net.n_edges)
             pair = (a // per) * n + b // per
-            uniq, inv = np.unique(pair, return_inverse=True)
-            mean = sp.csr_matrix(
-                (1.0 / np.bincount(inv)[inv], (inv, np.arange(len(a)))), (len(uniq), len(a))
-            )
-            blocks.append((mean @ routes).tocsr())
-            pairs.append(uniq)
+            blocks.append(average_by_key(routes, np.zeros(len(a)), pair)[0])
+            pairs.append(np.unique(pair))
         pair = np.concatenate(pairs) if pairs else np.zeros(0, np.int64)
         routes = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((0, net.n_edges))
         return cls(points.ids[pair // n], points.ids[pair % n], routes)

@@ -21,6 +21,8 @@ from .geojson import inside_rings, rings_of
 #: TLC's taxi zone map, shipped with the package (263 zones, WGS84).
 TLC_ZONES = Path(__file__).resolve().with_name("taxi_zones.geojson")
 ID_PROPERTY = "LocationID"
+#: TLC's zone ID of a place in no zone ("Unknown").
+UNKNOWN_ZONE = 264
 
 
 @dataclass(frozen=True)
@@ -258,10 +260,17 @@ def _to_lonlat(path: Path, shapes: list[list[np.ndarray]], wkt: str) -> list[lis
     return out
 
 
+def zone_of_trips(zones: ZoneMap, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+    """:meth:`ZoneMap.zone_of` as TLC codes it: :data:`UNKNOWN_ZONE` where a point is in no
+    zone."""
+    found = zones.zone_of(lon, lat)
+    return np.where(found >= 0, found, UNKNOWN_ZONE)
+
+
 def zone_level_records(records, zones: ZoneMap):
     """The rows TLC publishes since 2016-07 for trip records of its 2016 coordinate layout:
     ``tpep_`` times and ``trip_distance`` as they are, each end's zone ID (``PULocationID``,
-    ``DOLocationID``; 264, TLC's unknown, outside every zone), coordinates dropped."""
+    ``DOLocationID``; :data:`UNKNOWN_ZONE` outside every zone), coordinates dropped."""
     import pandas as pd
 
     from .layouts import TLC_2016_COLUMNS as c
@@ -276,8 +285,7 @@ def zone_level_records(records, zones: ZoneMap):
     for end, column in (("pickup", "PULocationID"), ("dropoff", "DOLocationID")):
         lon = pd.to_numeric(records[c[f"{end}_lon"]], errors="coerce").to_numpy(float)
         lat = pd.to_numeric(records[c[f"{end}_lat"]], errors="coerce").to_numpy(float)
-        found = zones.zone_of(np.nan_to_num(lon), np.nan_to_num(lat))
-        out[column] = np.where(found >= 0, found, 264)
+        out[column] = zone_of_trips(zones, np.nan_to_num(lon), np.nan_to_num(lat))
     return out
 
 
