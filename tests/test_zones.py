@@ -477,3 +477,34 @@ def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_pat
     in_manhattan = times.origin_zone.isin(manhattan) & times.destination_zone.isin(manhattan)
     assert times.n_trips[in_manhattan].sum() > 0.99 * summary["n_trips_used"]  # edge slivers
     assert times.n_trips.sum() > 0.999 * summary["n_trips_used"]  # pairs with a sampled route
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--zone-points", "0"], "zone_points must be at least 1, got 0"),
+        (["--zone-routes", "0"], "zone_routes must be at least 1, got 0"),
+    ],
+)
+def test_bad_zone_flags_are_one_line_errors(
+    grid_zone_trips, grid_net, tmp_path, capsys, flags, message
+):
+    argv = ["calibrate", "--net", str(grid_net), "--trips", str(grid_zone_trips["zone_csv"])]
+    argv += ["--out", str(tmp_path / "o"), "-q", *flags]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"sumo-scaling: error: {message}\n"
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"zone_draw_m": -1.0}, "zone_draw_m must be non-negative, got -1.0"),
+        ({"zone_window_m": float("nan")}, "zone_window_m must be non-negative, got nan"),
+        ({"zone_placement": "nearest"}, "zone_placement must be one of distance, soft"),
+    ],
+)
+def test_bad_zone_options_are_refused_before_any_work(options, message):
+    config = CalibrationConfig(placement=PlacementOptions(**options))
+    with pytest.raises(InputError, match=message):
+        config.validated()
