@@ -11,7 +11,9 @@ Two halves on a small shared core:
   simulation and its KPIs, checked by the replay and swept over fleet sizes and networks; the
   same times and requests as FleetPy input.
 
-:mod:`sumo_scaling.scenario` reads scenario files and :mod:`sumo_scaling.cli` is the command line.
+:mod:`sumo_scaling.scenario` holds what a run does (read from a scenario file or a command line,
+every setting defined once in the config dataclasses, see :mod:`sumo_scaling.options`),
+:mod:`sumo_scaling.run` runs it, and :mod:`sumo_scaling.cli` is the command line over both.
 """
 
 from .calibration.config import CalibrationConfig
@@ -23,19 +25,23 @@ from .core.errors import InputError
 from .core.layouts import TLC_2016_COLUMNS
 from .core.network import Network, build_network, load_network
 from .core.placement import PlacementOptions
+from .core.results import CalibrationResult, FleetResult
 from .core.trips import TripFilter, read_trips
 from .core.weights import TravelTimes
 from .core.zones import load_zone_map
+from .fleet.config import OperatorParams, SimulationConfig
 from .fleet.fleetpy import export_fleetpy, write_fleetpy
-from .fleet.operator import OperatorParams
 from .fleet.requests import build_requests
-from .fleet.simulation import SimulationConfig, simulate
-from .scenario import Scenario, load_scenario, run_scenario
+from .fleet.simulation import simulate
+from .run import run_calibration, run_fleet, run_scenario
+from .scenario import Scenario, load_scenario, save_scenario
 
 __version__ = "0.1.0"
 __all__ = [
     "Calibration",
     "CalibrationConfig",
+    "CalibrationResult",
+    "FleetResult",
     "InputError",
     "Network",
     "OperatorParams",
@@ -56,7 +62,10 @@ __all__ = [
     "load_scenario",
     "load_zone_map",
     "read_trips",
+    "run_calibration",
+    "run_fleet",
     "run_scenario",
+    "save_scenario",
     "simulate",
     "write_fleetpy",
     "write_outputs",

@@ -1,26 +1,21 @@
-"""Command line: ``sumo-scaling net | calibrate | simulate | run | export``, thin over the
-library."""
+"""Command line: ``sumo-scaling net | calibrate | evaluate | simulate | sumo-config | run |
+export``: parsing and printing over the run layer (:mod:`sumo_scaling.run`); every setting's flag
+comes from its definition (:mod:`sumo_scaling.options`)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from .calibration.config import METHODS, CalibrationConfig
+from .calibration.config import METHODS
 from .core.clock import POOLS, format_clock
 from .core.errors import InputError, SumoError
-from .core.files import write_text_atomic
-from .core.trips import TripFilter
-from .core.zone_placement import ZONE_PLACEMENTS
-from .fleet.signals import SIGNALS
-from .fleet.simulation import SimulationConfig
+from .options import Option, add_flags, values_from_args
 
 EXIT_INPUT = 2
-_CAL, _SIM = CalibrationConfig(), SimulationConfig()
 
 EXAMPLES = """examples:
   sumo-scaling run scenarios/manhattan-2016-03.toml --out results/march
@@ -30,37 +25,52 @@ EXAMPLES = """examples:
       --trips trips.csv.gz --fleet 1500 --begin 08:00 --end 09:00 --out results/fleet
 """
 
+#: Flags every run of these commands needs.
+REQUIRED = {"network.net", "trips.files", "output.dir"}
+
 
 class _Help(argparse.RawDescriptionHelpFormatter):
-    """Each option's default in its help (where it has one), examples kept as written."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        if action.default in (None, False, argparse.SUPPRESS) or "default" in text:
-            return text
-        return f"{text} (default: %(default)s)"
+    """Examples kept as written."""
 
 
-def _parse_pairs(text: str | None, option: str, form: str) -> dict[str, str]:
-    """``KEY=VALUE,KEY=VALUE`` of a command-line option as a dict."""
-    if not text:
-        return {}
-    out = {}
-    for item in text.split(","):
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip() or not value.strip():
-            raise InputError(f"{option} expects {form}[,...], got {item!r}")
-        out[key.strip()] = value.strip()
-    return out
+def _options(*, roots: Sequence[str], extra: Callable[[Option], bool] = lambda o: False):
+    from .scenario import OPTIONS
+
+    return [o for o in OPTIONS if o.group.path[0] in roots or extra(o)]
 
 
-def _network_arg(path: str, progress: bool) -> Path:
-    from .core.network import build_network
+def _request_placement(o: Option) -> bool:
+    """The calibration settings that place a fleet's requests too."""
+    return o.dest == "calibration.pool" or o.group.path[1:] in (("placement",), ("trip_filter",))
 
-    p = Path(path)
-    if p.name.endswith((".osm", ".osm.gz", ".osm.xml")):
-        return build_network(p, progress=progress)
-    return p
+
+def _simulate_setting(o: Option) -> bool:
+    return _request_placement(o) or o.dest == "output.dir"
+
+
+def _evaluate_setting(o: Option) -> bool:
+    placing = _request_placement(o) and o.dest != "calibration.pool"
+    return placing or o.dest in ("calibration.seed", "output.dir")
+
+
+CALIBRATE = {"roots": ("network", "trips", "calibration", "output")}
+SIMULATE = {"roots": ("network", "trips", "fleet", "simulation"), "extra": _simulate_setting}
+EVALUATE = {"roots": ("network", "trips"), "extra": _evaluate_setting}
+
+
+def _add_settings(p: argparse.ArgumentParser, options: list[Option], required=()) -> None:
+    add_flags(p, options, required=set(required))
+    p.set_defaults(options=options)
+
+
+def _scenario(args: argparse.Namespace, fleet: bool):
+    """The command line's scenario, written to ``--save-config`` if given."""
+    from .scenario import save_scenario, scenario_from_values
+
+    sc = scenario_from_values(values_from_args(args, args.options), fleet=fleet)
+    if getattr(args, "save_config", None):
+        save_scenario(sc, args.save_config)
+    return sc
 
 
 def _cmd_net(args: argparse.Namespace) -> None:
@@ -105,86 +115,83 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"outputs in {out}")
 
 
-def _zone_options(args: argparse.Namespace):
-    """The placement options with the zone flags' values."""
-    return replace(
-        _CAL.placement,
-        zone_placement=args.zone_placement,
-        zone_points=args.zone_points,
-        zone_routes=args.zone_routes,
+def _print_fleet(fleet, sc) -> None:
+    if fleet.sweep is not None:
+        cols = ["network", "fleet", "served_share", "profit_usd", "wait_median_s"]
+        print(fleet.sweep[cols].to_string(index=False))
+        print(f"fleet sweep written to {fleet.out_dir}")
+        incomplete = fleet.sweep[~fleet.sweep.complete.astype(bool)]
+        for _, row in incomplete.iterrows():
+            print(f"run incomplete: {row.network} with {row.fleet} taxis", file=sys.stderr)
+        return
+    if fleet.replay is not None:
+        print(_replay_line(fleet.replay))
+    k = fleet.kpis
+    print(
+        f"{k['requests']} requests, {k['served']} served ({k['served_share']:.1%}), "
+        f"{k['rejected']} rejected, {k['late_cancelled']} not picked up in time; profit "
+        f"{k['profit_usd']:.2f} $; median wait {k['waiting_s']['median']} s; "
+        f"{format_clock(fleet.window_s[0])}-{format_clock(fleet.window_s[1])} simulated in "
+        f"{fleet.wall_s:.0f} s ({k['simulated_s'] / max(fleet.wall_s, 1e-9):.0f}x real time)"
     )
-
-
-def _zone_map(args: argparse.Namespace):
-    """The zone map the arguments name (read now, so that a bad file is reported first), or
-    None for TLC's shipped taxi zones."""
-    from .core.zones import ID_PROPERTY, TLC_ZONES, load_zone_map
-
-    if not args.zones and args.zone_id_property == ID_PROPERTY:
-        return None
-    return load_zone_map(args.zones or TLC_ZONES, args.zone_id_property)
+    if not k["complete"]:
+        print(f"run incomplete: {k['failure']}", file=sys.stderr)
+    print(f"results written to {fleet.out_dir}")
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:
-    from .calibration.outputs import write_outputs
-    from .calibration.pipeline import calibrate
+    from .run import run_calibration
 
-    config = replace(
-        _CAL,
-        methods=tuple(args.methods.split(",")),
-        period_min=args.period_min,
-        cell_m=args.cell_m,
-        min_speed_kmh=args.min_speed_kmh,
-        folds=args.folds,
-        pool=args.pool,
-        seed=args.seed,
-        jobs=args.jobs,
-        solvers=_parse_pairs(args.solver, "--solver", "METHOD=SOLVER"),
-        cluster=args.cluster or "",
-        zone_times=args.zone_times,
-        rsm=replace(
-            _CAL.rsm,
-            strength=args.rsm_strength,
-            huber_s=args.rsm_huber_s,
-            smoothing=args.rsm_smoothing,
-        ),
-        placement=_zone_options(args),
-        trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
-    )
-    cal = calibrate(
-        _network_arg(args.net, not args.quiet),
-        args.trips,
-        config,
-        boundary=args.boundary,
-        columns=_parse_pairs(args.columns, "--columns", "FIELD=COLUMN"),
-        progress=not args.quiet,
-        zones=_zone_map(args),
-    )
-    write_outputs(cal, args.out, plots=not args.no_plots, progress=not args.quiet)
-    _print_summary(cal.summary, Path(args.out))
+    sc = _scenario(args, fleet=False)
+    if not sc.calibrates:
+        raise InputError(f"--methods must name at least one of {', '.join(METHODS)}")
+    result = run_calibration(sc, progress=not args.quiet)
+    _print_summary(result.summary, sc.out_dir)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> None:
+    from .run import run_fleet
+
+    sc = _scenario(args, fleet=True)
+    _print_fleet(run_fleet(sc, progress=not args.quiet), sc)
+
+
+def _cmd_run(args: argparse.Namespace) -> None:
+    from .run import run_calibration, run_fleet
+    from .scenario import load_scenario, validated
+
+    sc = load_scenario(args.scenario)
+    if args.out:
+        sc = replace(sc, output=replace(sc.output, dir=str(Path(args.out).resolve())))
+    if args.no_plots:
+        sc = replace(sc, output=replace(sc.output, plots=False))
+    if args.cluster:
+        sc = validated(replace(sc, calibration=replace(sc.calibration, cluster=args.cluster)))
+    cal = run_calibration(sc, progress=not args.quiet) if sc.calibrates else None
+    if cal is not None:
+        _print_summary(cal.summary, sc.out_dir)
+    if sc.fleet is not None and not args.no_simulate:
+        network = cal.calibration.network if cal is not None else None
+        _print_fleet(run_fleet(sc, progress=not args.quiet, network=network), sc)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from .calibration.scoring import evaluate_weights, write_evaluation
+    from .scenario import scenario_from_values
 
-    config = replace(
-        _CAL,
-        pool=args.pool,
-        seed=args.seed,
-        placement=_zone_options(args),
-        trip_filter=replace(_CAL.trip_filter, timezone=args.timezone, time_format=args.time_format),
-    )
+    sc = scenario_from_values(values_from_args(args, args.options), fleet=False)
+    config = replace(sc.calibration, pool=args.pool)
     evaluation = evaluate_weights(
-        _network_arg(args.net, not args.quiet),
+        sc.network_file(not args.quiet),
         args.weights,
-        args.trips,
+        sc.trip_files,
         config,
-        boundary=args.boundary,
-        columns=_parse_pairs(args.columns, "--columns", "FIELD=COLUMN"),
-        zones=_zone_map(args),
+        boundary=sc.boundary,
+        columns=dict(sc.trips.columns),
+        zones=sc.zone_map(),
         progress=not args.quiet,
     )
-    write_evaluation(evaluation, args.out)
+    write_evaluation(evaluation, sc.out_dir)
     s = evaluation.summary
     print(f"trips read {s['n_trips_read']}, used {s['n_trips_used']} ({s['layout']['name']})")
     print(f"{'weights':40} {'n':>7} {'p50 [min]':>10} {'p95 [min]':>10} {'mean [min]':>11} RMSLE")
@@ -193,30 +200,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
             f"{name[-40:]:40} {r['n']:7d} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
             f"{r['mean_abs_s'] / 60:11.2f} {r['rmsle']:.3f}"
         )
-    print(f"outputs in {args.out}")
-
-
-def _cmd_run(args: argparse.Namespace) -> None:
-    from .scenario import load_scenario, run_scenario
-
-    sc = load_scenario(args.scenario)
-    if args.cluster:
-        sc.config = replace(sc.config, cluster=args.cluster).validated()
-    out = Path(args.out) if args.out else sc.out_dir
-    cal, written = run_scenario(
-        sc, out, progress=not args.quiet, plots=not args.no_plots, simulate=not args.no_simulate
-    )
-    _print_summary(cal.summary, out)
-    if "sweep" in written:
-        import pandas as pd
-
-        table = pd.read_csv(written["sweep"])
-        cols = ["network", "fleet", "served_share", "profit_usd", "wait_median_s"]
-        print(table[cols].to_string(index=False))
-        print(f"fleet sweep written to {written['sweep'].parent}")
+    print(f"outputs in {sc.out_dir}")
 
 
 def _cmd_export_fleetpy(args: argparse.Namespace) -> None:
+    from .fleet.config import OperatorParams, SimulationConfig
     from .fleet.fleetpy import export_fleetpy, install_into
 
     fleets = tuple(_positive_ints(args.fleets, "--fleets"))
@@ -229,8 +217,8 @@ def _cmd_export_fleetpy(args: argparse.Namespace) -> None:
         trips=args.trips,
         net_file=args.net,
         fleets=fleets,
-        operator=_SIM.operator,
-        drain_s=_SIM.drain_s,
+        operator=OperatorParams(),
+        drain_s=SimulationConfig().drain_s,
         network_type=args.network_type,
     )
     if not args.quiet:
@@ -250,19 +238,6 @@ def _positive_ints(text: str, option: str) -> list[int]:
     if not values or min(values) < 1:
         raise InputError(f"{option} expects positive whole numbers N,N,..., got {text!r}")
     return values
-
-
-def _speed_correction(text: str) -> float | None:
-    """``auto`` (None) or a positive factor."""
-    if text == "auto":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0:
-        raise InputError(f"--speed-correction must be a positive number or 'auto', got {text!r}")
-    return value
 
 
 def _replay_line(report: dict) -> str:
@@ -291,11 +266,13 @@ def _window(args: argparse.Namespace) -> tuple[float | None, float | None]:
 
 def _cmd_sumo_config(args: argparse.Namespace) -> None:
     from .fleet.sumocfg import write_calibrated_config
+    from .scenario import scenario_from_values
 
     begin, end = _window(args)
-    config = replace(_SIM, meso=not args.micro, signals=args.signals, seed=args.seed)
+    values = values_from_args(args, args.options)
+    sim = scenario_from_values(values, fleet=False, complete=False).simulation
     report = write_calibrated_config(
-        args.calibration, args.method, args.out, config, begin, end, args.net
+        args.calibration, args.method, args.out, sim, begin, end, args.net
     )
     check = report["config_check"]["simulated_vs_calibrated"]
     print(_replay_line(report))
@@ -305,128 +282,15 @@ def _cmd_sumo_config(args: argparse.Namespace) -> None:
     )
 
 
-def _cmd_simulate(args: argparse.Namespace) -> None:
-    import numpy as np
-
-    from .core.network import load_network
-    from .core.weights import TravelTimes
-    from .fleet.requests import build_requests, request_span
-    from .fleet.simulation import simulate
-    from .fleet.sweep import replay_margin_s, tuned_driving
-
-    progress = not args.quiet
-    begin, end = _window(args)
-    correction = _speed_correction(args.speed_correction)
-    config = replace(
-        _SIM,
-        fleet=args.fleet,
-        seed=args.seed,
-        meso=not args.micro,
-        cell_m=args.cell_m,
-        zones=args.zones or "",
-        speed_correction=correction or 1.0,
-    )
-    net = load_network(_network_arg(args.net, progress))
-    tt = TravelTimes.from_weight_file(args.weights, net) if args.weights else None
-    config = config.validated()  # fleet and zones before the trips are read
-    requests, routes, _ = build_requests(
-        net,
-        args.trips,
-        begin if begin is not None else 0.0,
-        end if end is not None else np.inf,
-        pool=args.pool,
-        demand_scale=args.demand_scale,
-        seed=args.seed,
-        boundary=args.boundary,
-        trip_filter=replace(_CAL.trip_filter, time_format=args.time_format),
-        progress=progress,
-        zones=_zone_map(args),
-    )
-    first, last = request_span(requests, config.drain_s)
-    config = replace(
-        config,
-        begin_s=first if begin is None else begin,
-        end_s=last if end is None else end,
-    ).validated()
-    tt = tt or TravelTimes.free_flow(net)
-    out, driving = Path(args.out), None
-    if correction is None:
-        driving, report = tuned_driving(net, requests, tt, config)
-        config = replace(config, first_margin_s=replay_margin_s(report))
-        out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "replay.json", json.dumps(report, indent=2) + "\n")
-        print(_replay_line(report))
-    res = simulate(net, requests, routes, config, tt, out, progress=progress, driving=driving)
-    k = res.kpis
-    print(
-        f"{k['requests']} requests, {k['served']} served ({k['served_share']:.1%}), "
-        f"{k['rejected']} rejected, {k['late_cancelled']} not picked up in time; profit "
-        f"{k['profit_usd']:.2f} $; median wait {k['waiting_s']['median']} s; "
-        f"{format_clock(config.begin_s)}-{format_clock(config.end_s)} simulated in "
-        f"{res.wall_s:.0f} s "
-        f"({k['simulated_s'] / max(res.wall_s, 1e-9):.0f}x real time)"
-    )
-    if not k["complete"]:
-        print(f"run incomplete: {k['failure']}", file=sys.stderr)
-    print(f"results written to {out}")
+def _quiet(p: argparse.ArgumentParser, text: str = "no progress output") -> None:
+    p.add_argument("-q", "--quiet", action="store_true", help=text)
 
 
-def _add_mode(p: argparse.ArgumentParser) -> None:
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--meso", action="store_true", help="mesoscopic SUMO (the default)")
-    mode.add_argument("--micro", action="store_true", help="microscopic SUMO")
-
-
-def _add_common(p: argparse.ArgumentParser, pool_help: str) -> None:
-    p.add_argument("--pool", choices=POOLS, default=_CAL.pool, help=pool_help)
-    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
-    p.add_argument("--seed", type=int, default=_CAL.seed, help="random seed")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-
-
-def _add_zones(p: argparse.ArgumentParser, zones_help: str) -> None:
-    from .core.zones import ID_PROPERTY
-
-    p.add_argument("--zones", help=zones_help)
+def _save_config(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--zone-id-property",
-        default=ID_PROPERTY,
-        help="the zone map's property (or shapefile field) holding the zone IDs of the trips",
-    )
-    p.add_argument(
-        "--time-format",
-        default="",
-        help="strftime format of text times, such as '%%m/%%d/%%Y %%H:%%M' (default: ISO 8601)",
-    )
-
-
-def _add_zone_placement(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--zone-placement",
-        choices=ZONE_PLACEMENTS,
-        default=_CAL.placement.zone_placement,
-        help="how a zone-level trip's ends are placed in its zones: by its metered distance, "
-        "at random, or at the zones' centres",
-    )
-    p.add_argument(
-        "--zone-points",
-        type=int,
-        default=_CAL.placement.zone_points,
-        help="candidate end points per zone",
-    )
-    p.add_argument(
-        "--zone-routes",
-        type=int,
-        default=_CAL.placement.zone_routes,
-        help="candidate routes per trip whose weighted mean is its row (--zone-placement soft)",
-    )
-
-
-def _add_cluster(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--cluster",
-        help="fit on a Dask cluster: tcp://HOST:PORT of a running scheduler, or local:N worker "
-        "processes (needs the cluster extra; default: local processes, --jobs)",
+        "--save-config",
+        metavar="FILE",
+        help="also write these settings as a scenario file that `sumo-scaling run FILE` runs again",
     )
 
 
@@ -440,188 +304,99 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser(
-        "net", help="import an OSM file with netconvert (cached)", formatter_class=_Help
-    )
+    def command(name: str, help: str, example: str = "") -> argparse.ArgumentParser:
+        epilog = f"example:\n  {example}" if example else None
+        return sub.add_parser(name, help=help, epilog=epilog, formatter_class=_Help)
+
+    p = command("net", "import an OSM file with netconvert (cached)")
     p.add_argument("osm_file", help=".osm or .osm.gz")
     p.add_argument("-o", "--output", help="network file (default: beside the OSM file)")
     p.add_argument(
         "--config", help="netconvert .netccfg (default: netconvert.netccfg beside the OSM file)"
     )
     p.add_argument("--force", action="store_true", help="rebuild even if cached")
-    p.add_argument("-q", "--quiet", action="store_true", help="no status lines")
+    _quiet(p, "no status lines")
     p.set_defaults(func=_cmd_net)
 
-    p = sub.add_parser(
+    p = command(
         "calibrate",
-        help="fit factors from trips and write weight files",
-        formatter_class=_Help,
-        epilog="example:\n  sumo-scaling calibrate --net city.osm.gz --trips trips.csv --out cal",
+        "fit factors from trips and write weight files",
+        "sumo-scaling calibrate --net city.osm.gz --trips trips.csv --out cal",
     )
-    p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
-    p.add_argument(
-        "--trips", required=True, nargs="+", help="CSV, CSV.gz or Parquet trip files or globs"
-    )
-    p.add_argument(
-        "--methods", default=",".join(_CAL.methods), help=f"comma-separated, of {','.join(METHODS)}"
-    )
-    p.add_argument(
-        "--rsm-strength",
-        type=float,
-        default=_CAL.rsm.strength,
-        help="fixed RSM regularisation strength λ (none: chosen by inner cross-validation)",
-    )
-    p.add_argument(
-        "--rsm-huber-s",
-        type=float,
-        default=_CAL.rsm.huber_s,
-        help="fixed δ of RSM's Huber loss [s] (inf: squares; none: chosen by inner "
-        "cross-validation)",
-    )
-    p.add_argument(
-        "--rsm-smoothing",
-        type=float,
-        default=_CAL.rsm.smoothing,
-        help="fixed RSM smoothing μ between neighbouring periods' edge times (0: periods "
-        "fitted alone; none: chosen by inner cross-validation)",
-    )
-    p.add_argument("--period-min", type=float, default=_CAL.period_min, help="ΔT_scale [min]")
-    p.add_argument(
-        "--cell-m", type=float, default=_CAL.cell_m, help="grid cell side Δs_cell of the fill [m]"
-    )
-    p.add_argument(
-        "--min-speed-kmh", type=float, default=_CAL.min_speed_kmh, help="S_min [km/h] (1 mph)"
-    )
-    p.add_argument(
-        "--folds", type=int, default=_CAL.folds, help="held-out folds per period (0: none)"
-    )
-    _add_common(p, "fold days onto one by time of day")
-    p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
-    p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
-    _add_zones(p, "zone map of zone-level trips (GeoJSON, or a shapefile .shp/.zip)")
-    _add_zone_placement(p)
-    p.add_argument(
-        "--jobs",
-        type=int,
-        default=_CAL.jobs,
-        help="processes that place trips and fit (0: one per core)",
-    )
-    _add_cluster(p)
-    p.add_argument(
-        "--solver",
-        help="METHOD=SOLVER,...: ssm=clarabel|cvxpy|lsq, asm=highs|highs-ds|highs-ipm|cvxpy",
-    )
-    p.add_argument(
-        "--zone-times",
-        action="store_true",
-        help="write zone_times_<method>.parquet for trips with coordinates too (zone-level "
-        "trips always get them)",
-    )
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
+    _add_settings(p, _options(**CALIBRATE), REQUIRED)
+    _save_config(p)
+    _quiet(p)
     p.set_defaults(func=_cmd_calibrate)
 
-    p = sub.add_parser(
+    p = command(
         "evaluate",
-        help="score weight files on the trips of any file",
-        formatter_class=_Help,
-        epilog="example:\n  sumo-scaling evaluate --net net.xml.gz --weights "
-        "march/weights_rsm.xml.gz --trips april.parquet --out eval",
+        "score weight files on the trips of any file",
+        "sumo-scaling evaluate --net net.xml.gz --weights march/weights_rsm.xml.gz "
+        "--trips april.parquet --out eval",
     )
-    p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
     p.add_argument("--weights", required=True, nargs="+", help="edgeData weight files to score")
-    p.add_argument("--trips", required=True, nargs="+", help="trip files or globs to score on")
     p.add_argument(
         "--pool",
         choices=POOLS,
         default="all",
         help="the weight files' clock: all or weekdays, time of day; none, seconds from "
-        "midnight of the trips' first day",
+        "midnight of the trips' first day (default: all)",
     )
-    p.add_argument("--boundary", help="GeoJSON polygon trips must start and end in")
-    p.add_argument("--seed", type=int, default=_CAL.seed, help="random seed of zone placement")
-    p.add_argument("--columns", help="FIELD=COLUMN,... for other trip layouts")
-    p.add_argument("--timezone", default=TripFilter.timezone, help="time zone of naive times")
-    _add_zones(p, "zone map of zone-level trips (GeoJSON, or a shapefile .shp/.zip)")
-    _add_zone_placement(p)
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    _add_settings(
+        p,
+        _options(
+            roots=("network", "trips"),
+            extra=lambda o: (
+                _request_placement(o)
+                and o.dest != "calibration.pool"
+                or o.dest in ("calibration.seed", "output.dir")
+            ),
+        ),
+        REQUIRED,
+    )
+    _quiet(p)
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser(
+    p = command(
         "simulate",
-        help="AMoD taxi fleet in libsumo on a (calibrated) network",
-        formatter_class=_Help,
-        epilog="example:\n  sumo-scaling simulate --net net.xml.gz --weights cal/weights_rsm.xml.gz"
-        " --trips trips.csv --fleet 300 --out fleet",
+        "AMoD taxi fleet in libsumo on a (calibrated) network",
+        "sumo-scaling simulate --net net.xml.gz --weights cal/weights_rsm.xml.gz "
+        "--trips trips.csv --fleet 300 --out fleet",
     )
-    p.add_argument("--net", required=True, help=".net.xml(.gz), or an .osm(.gz) to import")
-    p.add_argument("--weights", help="weight file of a calibration (default: free flow)")
-    p.add_argument("--trips", required=True, nargs="+", help="trip files the requests come from")
-    p.add_argument("--fleet", required=True, type=int, help="number of taxis")
-    p.add_argument(
-        "--begin", help="HH:MM of the simulated day (default: the first request's minute)"
-    )
-    p.add_argument(
-        "--end",
-        help=f"HH:MM (default: {_SIM.drain_s / 60:.0f} min after the last request, to drain)",
-    )
-    _add_mode(p)
-    p.add_argument(
-        "--demand-scale", type=float, default=1.0, help="resample K times as many requests"
-    )
-    _add_common(p, "fold days onto one by time of day, as in calibration")
-    p.add_argument("--cell-m", type=float, default=_SIM.cell_m, help="rebalancing region side [m]")
-    _add_zones(
+    _add_settings(
         p,
-        "zone map: places zone-level trips and gives the rebalancing regions, one per zone "
-        "(GeoJSON, one region per Feature, or a shapefile .shp/.zip; default: TLC's taxi zones "
-        "for zone-level trips, --cell-m cells as regions)",
+        _options(
+            **{**SIMULATE, "extra": lambda o: _request_placement(o) or o.dest == "output.dir"}
+        ),
+        REQUIRED | {"fleet.fleets"},
     )
-    p.add_argument(
-        "--speed-correction",
-        default="auto",
-        help="factor on every edge speed, or 'auto': each edge's speed tuned per period on "
-        "replays of the recorded trips (replay.json)",
-    )
-    p.add_argument("--out", required=True, help="output directory")
+    _save_config(p)
+    _quiet(p)
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser(
+    p = command(
         "sumo-config",
-        help="a .sumocfg that drives plain sumo at a calibration's times",
-        formatter_class=_Help,
-        epilog="example:\n  sumo-scaling sumo-config --calibration cal --method asm --micro"
-        " --out cfg\n  sumo -c cfg/calibrated.sumocfg -r routes.xml",
+        "a .sumocfg that drives plain sumo at a calibration's times",
+        "sumo-scaling sumo-config --calibration cal --method asm --micro --out cfg\n"
+        "  sumo -c cfg/calibrated.sumocfg -r routes.xml",
     )
     p.add_argument("--calibration", required=True, help="output directory of a calibration")
     p.add_argument("--method", required=True, help="its method to drive (mfm, ssm, asm, rsm)")
     p.add_argument("--net", help="the calibration's network, if not where it was calibrated")
-    _add_mode(p)
     p.add_argument("--begin", help="HH:MM of the first period to tune (default: the first trip)")
     p.add_argument("--end", help="HH:MM of the window's end (default: after the last trip)")
-    p.add_argument(
-        "--signals",
-        choices=SIGNALS,
-        default=_SIM.signals,
-        help="micro's signal programs: actuated (the tuned default) or the network's fixed ones",
-    )
-    p.add_argument("--seed", type=int, default=_SIM.seed, help="SUMO's random seed")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    _add_settings(p, _options(roots=(), extra=lambda o: o.dest in _SUMO_CONFIG_SETTINGS))
+    _quiet(p)
     p.set_defaults(func=_cmd_sumo_config)
 
-    p = sub.add_parser(
-        "run",
-        help="network, calibration and fleet sweep from a scenario TOML",
-        formatter_class=_Help,
-    )
-    p.add_argument("scenario", help="scenario .toml (see scenarios/)")
+    p = command("run", "network, calibration and fleet runs from a scenario file")
+    p.add_argument("scenario", help="scenario .toml (see scenarios/ and docs/reference.md)")
     p.add_argument("--out", help="output directory (default: the scenario's)")
-    p.add_argument("--no-simulate", action="store_true", help="skip the [simulate] sweep")
-    _add_cluster(p)
+    p.add_argument("--no-simulate", action="store_true", help="skip the [simulate] runs")
+    p.add_argument("--cluster", help="as [cluster] address: tcp://HOST:PORT or local:N")
     p.add_argument("--no-plots", action="store_true", help="write no PNG figures")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    _quiet(p)
     p.set_defaults(func=_cmd_run)
 
     export = sub.add_parser(
@@ -643,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also the calibration's trips as FleetPy requests, a taxi type and a scenario",
     )
-    p.add_argument("--fleets", default=str(_SIM.fleet), help="fleet sizes of the scenario, N,N,...")
+    p.add_argument("--fleets", default="100", help="fleet sizes of the scenario, N,N,...")
     p.add_argument("--net", help="network file (default: the calibration's, from summary.json)")
     p.add_argument(
         "--network-type",
@@ -654,9 +429,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--install", metavar="FLEETPY_DIR", help="with --trips: also copy it into a FleetPy tree"
     )
-    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    _quiet(p, "print nothing but errors")
     p.set_defaults(func=_cmd_export_fleetpy)
     return parser
+
+
+_SUMO_CONFIG_SETTINGS = ("simulation.meso", "simulation.signals", "simulation.seed")
 
 
 def _error(message: str, bars: bool) -> None:

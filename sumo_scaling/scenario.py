@@ -1,321 +1,382 @@
-"""Scenario files (TOML): a network, trip files and calibration parameters in one place.
+"""Scenarios: a network, trip files, the calibration's and the fleet's settings and the output
+directory in one object, read from a TOML file or a command line and written back as TOML.
 
-Paths are relative to the scenario file. Example::
+Paths in a file are relative to it. Example::
 
     name = "manhattan-2016-06-09"
     [network]
-    osm = "../nets/manhattan/manhattan_highways_2019-10-26.osm.gz"
+    net = "../nets/manhattan/manhattan_highways_2019-10-26.osm.gz"
     boundary = "../nets/manhattan/manhattan-boundary.geojson"
     [trips]
     files = ["data/yellow_tripdata_2016-06-09_2105.csv"]
     [calibration]
     methods = ["mfm", "ssm", "asm"]
-    pool = "none"
+    [simulate]
+    fleets = [50, 100]
+
+Every key is one setting of :mod:`sumo_scaling.options` (``docs/reference.md`` lists them).
+``[calibration] methods = []`` runs no calibration: its placement and cleaning settings then
+only place the requests of ``[simulate]``.
 """
 
 from __future__ import annotations
 
+import os
 import sys
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from .calibration.config import CalibrationConfig
-from .calibration.outputs import write_outputs
-from .calibration.pipeline import Calibration, calibrate
+from .calibration.config import METHODS, CalibrationConfig
 from .calibration.rsm import RsmOptions
 from .core.clock import parse_clock
 from .core.errors import InputError, require_file
-from .core.network import build_network, load_network
+from .core.files import write_text_atomic
 from .core.placement import PlacementOptions
+from .core.settings import SettingError, check_settings, setting
 from .core.trips import TripFilter
-from .core.weights import TravelTimes, weight_file_name
 from .core.zones import ID_PROPERTY, TLC_ZONES, ZoneMap, load_zone_map
-from .fleet.operator import OperatorParams
-from .fleet.simulation import SimulationConfig
+from .fleet.config import OperatorParams, SimulationConfig
+from .options import Group, Option, from_toml, locate, options_of, to_toml, value_at, with_values
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-
-def _names(cls) -> set[str]:
-    return {f.name for f in fields(cls)}
-
-
-#: [calibration] keys of the nested options: RSM's as ``rsm_<field>``, matching's as they are.
-_RSM_KEYS = {f"rsm_{name}": name for name in _names(RsmOptions)}
-_PLACEMENT_KEYS = _names(PlacementOptions)
-_SECTIONS = {
-    "network": {"osm", "net", "netconvert_config", "boundary"},
-    "trips": {"files", "columns", "timezone", "time_format", "zones", "zone_id_property"},
-    "calibration": (_names(CalibrationConfig) - {"trip_filter", "rsm", "placement", "cluster"})
-    | set(_RSM_KEYS)
-    | _PLACEMENT_KEYS,
-    "filter": {f.name for f in fields(TripFilter)} - {"timezone"},
-    "output": {"dir"},
-    "cluster": {"address"},
-    "simulate": {"fleets", "networks", "begin", "end", "demand_scale"}
-    | (_names(SimulationConfig) - {"fleet", "begin_s", "end_s", "operator"})
-    | _names(OperatorParams),
-}
+OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
 
 
 @dataclass(frozen=True)
-class SweepSpec:
-    """The ``[simulate]`` section: fleet sizes x networks on one simulated day.
+class NetworkSource:
+    """The ``[network]`` section."""
 
-    ``begin_s``/``end_s`` ``None``: the requests' span (plus the config's drain).
-    """
+    net: str = setting(
+        "", ".net.xml(.gz), or an .osm(.gz) that netconvert imports (cached)", path=True
+    )
+    netconvert_config: str = setting(
+        "",
+        "netconvert .netccfg of an OSM import (default: the one beside the OSM file)",
+        path=True,
+    )
+    boundary: str = setting("", "GeoJSON polygon trips must start and end in", path=True)
 
-    fleets: tuple[int, ...]
-    networks: tuple[str, ...]
-    config: SimulationConfig
-    demand_scale: float = 1.0
-    tune_speeds: bool = True
-    begin_s: float | None = None
-    end_s: float | None = None
+    @property
+    def is_osm(self) -> bool:
+        return self.net.lower().endswith(OSM_SUFFIXES)
 
 
-def _sweep_spec(path: Path, sec: dict, config: CalibrationConfig) -> SweepSpec:
-    sec = dict(sec)
-    demand = sec.pop("demand_scale", 1.0)
-    if isinstance(demand, bool) or not (isinstance(demand, (int, float)) and demand > 0):
-        raise InputError(f"{path}: [simulate] demand_scale must be positive, got {demand}")
-    fleets = sec.pop("fleets", [100])
-    fleets = [fleets] if isinstance(fleets, int) else list(fleets)
-    networks = sec.pop("networks", ["free", *config.methods])
-    networks = networks.split(",") if isinstance(networks, str) else list(networks)
-    bad = [n for n in networks if n != "free" and n not in config.methods]
-    if bad:
-        raise InputError(
-            f"{path}: [simulate] networks {bad} are not calibrated; use 'free' or one of "
-            f"{list(config.methods)}"
-        )
-    if not fleets or any(not isinstance(f, int) or f < 1 for f in fleets):
-        raise InputError(f"{path}: [simulate] fleets must be positive whole numbers, got {fleets}")
-    correction = sec.pop("speed_correction", "auto")
-    correct = correction == "auto"
-    op = {k: sec.pop(k) for k in list(sec) if k in _names(OperatorParams)}
-    span = {
-        key: parse_clock(sec.pop(key), f"{path}: [simulate] {key}") if key in sec else None
-        for key in ("begin", "end")
-    }
-    try:
-        sim = SimulationConfig(
-            fleet=fleets[0],
-            begin_s=span["begin"] or 0.0,
-            end_s=span["end"] or SimulationConfig.end_s,
-            operator=OperatorParams(**op),
-            cell_m=float(sec.pop("cell_m", config.cell_m)),
-            zones=str((path.parent / sec.pop("zones")).resolve()) if "zones" in sec else "",
-            speed_correction=1.0 if correct else float(correction),
-            **sec,
-        ).validated()
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{path}: [simulate] {exc}") from None
-    return SweepSpec(
-        tuple(fleets), tuple(networks), sim, float(demand), correct, span["begin"], span["end"]
+@dataclass(frozen=True)
+class TripSource:
+    """The ``[trips]`` section (cleaning rules in ``[filter]``)."""
+
+    files: tuple[str, ...] = setting(
+        (), "CSV, CSV.gz or Parquet trip files or globs", flag="trips", path=True
+    )
+    columns: Mapping[str, str] = setting({}, "FIELD=COLUMN pairs for other trip layouts")
+    zones: str = setting(
+        "",
+        "zone map of zone-level trips, GeoJSON or a shapefile .shp/.zip (default: TLC's taxi "
+        "zones); also the fleet's rebalancing regions",
+        path=True,
+    )
+    zone_id_property: str = setting(
+        ID_PROPERTY, "the zone map's property (or shapefile field) holding the trips' zone IDs"
     )
 
 
-@dataclass
-class Scenario:
-    """A parsed scenario file with absolute paths."""
+@dataclass(frozen=True)
+class FleetSpec:
+    """The ``[simulate]`` section's runs: fleet sizes x networks on one simulated day."""
 
-    path: Path
-    name: str
-    osm: Path | None
-    net: Path | None
-    netconvert_config: Path | None
-    boundary: Path | None
-    trip_files: list[Path]
-    columns: dict[str, str]
-    config: CalibrationConfig
-    out_dir: Path
-    zones: ZoneMap | None = None
-    raw: dict[str, Any] = field(default_factory=dict)
-    sweep: SweepSpec | None = None
+    fleets: tuple[int, ...] = setting((100,), "fleet sizes", low=1, flag="fleet")
+    networks: tuple[str, ...] = setting(
+        (),
+        "networks to drive: free (free flow), a method calibrated in the same run, or a weight "
+        "file (default: free and every calibrated method)",
+        flag="weights",
+    )
+    begin: str = setting("", "HH:MM of the simulated day (default: the first request's minute)")
+    end: str = setting("", "HH:MM (default: drain_s after the last request)")
+    demand_scale: float = setting(1.0, "resample K times as many requests", above=0)
+    speed_correction: str = setting(
+        "auto",
+        "factor on every edge speed, or auto: each edge's speed tuned per period on replays "
+        "of the recorded trips (replay.json)",
+    )
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """The ``[output]`` section."""
+
+    dir: str = setting("", "output directory (default: results/NAME)", flag="out", path=True)
+    plots: bool = setting(True, "write PNG figures", negative="no-plots")
+
+
+GROUPS = (
+    Group(NetworkSource, ("network",), "network"),
+    Group(TripSource, ("trips",), "trips"),
+    Group(CalibrationConfig, ("calibration",), "calibration"),
+    Group(PlacementOptions, ("calibration", "placement"), "calibration"),
+    Group(RsmOptions, ("calibration", "rsm"), "calibration", "rsm_"),
+    Group(TripFilter, ("calibration", "trip_filter"), "filter"),
+    Group(FleetSpec, ("fleet",), "simulate"),
+    Group(SimulationConfig, ("simulation",), "simulate"),
+    Group(OperatorParams, ("simulation", "operator"), "simulate"),
+    Group(OutputSpec, ("output",), "output"),
+)
+OPTIONS = options_of(GROUPS)
+#: Older spellings still read: ``[network] osm`` is ``net``.
+ALIASES = {("network", "osm"): ("network", "net")}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What a run does: see the module's docstring. ``fleet`` None: no fleet runs."""
+
+    name: str = "scenario"
+    network: NetworkSource = NetworkSource()
+    trips: TripSource = TripSource()
+    calibration: CalibrationConfig = CalibrationConfig()
+    fleet: FleetSpec | None = None
+    simulation: SimulationConfig = SimulationConfig()
+    output: OutputSpec = OutputSpec()
+    path: Path | None = field(default=None, compare=False)
+
+    @property
+    def calibrates(self) -> bool:
+        return bool(self.calibration.methods)
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.output.dir) if self.output.dir else Path.cwd() / "results" / self.name
+
+    @property
+    def trip_files(self) -> list[Path]:
+        return [Path(f) for f in self.trips.files]
+
+    @property
+    def boundary(self) -> Path | None:
+        return Path(self.network.boundary) if self.network.boundary else None
+
+    @property
+    def config(self) -> CalibrationConfig:
+        return self.calibration
+
+    def zone_map(self) -> ZoneMap | None:
+        """The trips' zone map (None: TLC's shipped taxi zones, read where needed)."""
+        if not self.trips.zones and self.trips.zone_id_property == ID_PROPERTY:
+            return None
+        return load_zone_map(self.trips.zones or TLC_ZONES, self.trips.zone_id_property)
 
     def network_file(self, progress: bool = False) -> Path:
-        """The scenario's network, built from OSM (cached) when it names an OSM file."""
-        if self.net is not None:
-            return require_file(self.net, f"{self.path}: network file")
-        return build_network(self.osm, config_file=self.netconvert_config, progress=progress)
+        """The network, imported from OSM with netconvert (cached) when it is an OSM file."""
+        from .core.network import build_network
+
+        if not self.network.is_osm:
+            return require_file(self.network.net, "network file")
+        config = self.network.netconvert_config or None
+        return build_network(self.network.net, config_file=config, progress=progress)
+
+    def networks(self) -> tuple[str, ...]:
+        """The fleet's networks, the default filled in."""
+        spec = self.fleet or FleetSpec()
+        return spec.networks or ("free", *self.calibration.methods)
+
+    def window_s(self) -> tuple[float | None, float | None]:
+        """``[simulate]`` begin and end in seconds of the day (None: the requests' span)."""
+        spec = self.fleet or FleetSpec()
+        begin = parse_clock(spec.begin, "begin") if spec.begin else None
+        end = parse_clock(spec.end, "end") if spec.end else None
+        return begin, end
+
+    def speed_correction(self) -> float | None:
+        """The fleet's factor on every edge speed (None: tuned)."""
+        text = str((self.fleet or FleetSpec()).speed_correction)
+        return None if text == "auto" else float(text)
+
+
+def validated(sc: Scenario, source: str | None = None, complete: bool = True) -> Scenario:
+    """``sc`` with its configs checked and normalised; raises InputError naming the flag
+    (``source`` None) or the scenario file and key of a bad value. ``complete``: it must name
+    its network and trips."""
+    try:
+        return _validated(sc, complete)
+    except SettingError as exc:
+        root, _, key = exc.key.partition(".")
+        raise locate(SettingError(key, exc.problem), (root,), OPTIONS, source) from None
+
+
+def _prefixed(root: str, exc: SettingError) -> SettingError:
+    return SettingError(f"{root}.{exc.key}", exc.problem)
+
+
+def _validated(sc: Scenario, complete: bool) -> Scenario:
+    if complete and not sc.network.net:
+        raise SettingError("network.net", "must name a network file")
+    if complete and not sc.trips.files:
+        raise SettingError("trips.files", "must name at least one trip file")
+    sources = ((sc.network, "network"), (sc.trips, "trips"), (sc.output, "output"))
+    for obj, root in sources if complete else ():
+        try:
+            check_settings(obj)
+        except SettingError as exc:
+            raise _prefixed(root, exc) from None
+    cal = sc.calibration
+    try:
+        if cal.methods:
+            cal = cal.validated()
+        else:
+            cal = replace(replace(cal, methods=METHODS).validated(), methods=())
+    except SettingError as exc:
+        raise _prefixed("calibration", exc) from None
+    sc = replace(sc, calibration=cal)
+    if sc.fleet is None:
+        return sc
+    return replace(sc, fleet=_fleet_checked(sc))
+
+
+def _fleet_checked(sc: Scenario) -> FleetSpec:
+    spec = sc.fleet
+    try:
+        check_settings(replace(spec, networks=sc.networks()))
+    except SettingError as exc:
+        raise _prefixed("fleet", exc) from None
+    for name in sc.networks():
+        if name in METHODS and name not in sc.calibration.methods:
+            raise SettingError(
+                "fleet.networks",
+                f"names {name!r}, which is not calibrated here; use free, one of "
+                f"{list(sc.calibration.methods)} or a weight file",
+            )
+        if name != "free" and name not in METHODS:
+            require_file(name, "weight file")
+    try:
+        begin, end = sc.window_s()
+    except InputError as exc:
+        raise SettingError(
+            "fleet.begin" if "begin" in str(exc) else "fleet.end", f"must be HH:MM: {exc}"
+        ) from None
+    if begin is not None and end is not None and not end > begin:
+        raise SettingError("fleet.end", f"({spec.end}) must be after begin ({spec.begin})")
+    try:
+        correction = sc.speed_correction()
+    except ValueError:
+        correction = float("nan")
+    if correction is not None and not correction > 0:
+        raise SettingError(
+            "fleet.speed_correction",
+            f"must be a positive number or auto, got {spec.speed_correction!r}",
+        )
+    try:
+        replace(sc.simulation, fleet=spec.fleets[0]).validated()
+    except SettingError as exc:
+        raise _prefixed("simulation", exc) from None
+    return replace(spec, speed_correction=str(spec.speed_correction))
+
+
+# -- scenario files -----------------------------------------------------------------------------
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; raises InputError naming the file and the bad key."""
+    """Read and check a scenario file; raises InputError naming the file and the bad key."""
     path = require_file(path, "scenario file").resolve()
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path} is not valid TOML: {exc}") from None
-    base = path.parent
-    for key, value in doc.items():
-        if key == "name":
+    by_key = {o.scenario_key: o for o in OPTIONS}
+    sections = {section for section, _ in by_key}
+    values: dict[Option, Any] = {}
+    for section, table in doc.items():
+        if section == "name":
             continue
-        if key not in _SECTIONS:
-            raise InputError(f"{path}: unknown section [{key}]; known: {', '.join(_SECTIONS)}")
-        allowed = _SECTIONS[key]
-        if allowed is not None:
-            if not isinstance(value, dict):
-                raise InputError(f"{path}: [{key}] must be a table")
-            bad = set(value) - allowed
-            if bad:
-                raise InputError(
-                    f"{path}: unknown key(s) {sorted(bad)} in [{key}]; known: {sorted(allowed)}"
-                )
-
-    def rel(v: str | None) -> Path | None:
-        return None if v is None else (base / v).resolve()
-
-    network = doc.get("network", {})
-    if ("osm" in network) == ("net" in network):
-        raise InputError(f"{path}: [network] needs exactly one of 'osm' or 'net'")
-    trips = doc.get("trips", {})
-    files = trips.get("files")
-    if isinstance(files, str):
-        files = [files]
-    if not files:
-        raise InputError(f"{path}: [trips] needs 'files'")
-    cal = dict(doc.get("calibration", {}))
-    if isinstance(cal.get("methods"), str):
-        cal["methods"] = cal["methods"].split(",")
-    if "methods" in cal:
-        cal["methods"] = tuple(cal["methods"])
-    rsm = {name: cal.pop(key) for key, name in _RSM_KEYS.items() if key in cal}
-    for grid in ("strengths", "huber_grid_s", "smoothings"):
-        if grid in rsm and not isinstance(rsm[grid], str):
-            rsm[grid] = tuple(rsm[grid])
-    placement = {key: cal.pop(key) for key in _PLACEMENT_KEYS if key in cal}
-    if "address" in doc.get("cluster", {}):
-        cal["cluster"] = str(doc["cluster"]["address"])
-    flt = dict(doc.get("filter", {}))
-    for key in ("timezone", "time_format"):
-        if key in trips:
-            flt[key] = trips[key]
+        if section not in sections:
+            raise InputError(
+                f"{path}: unknown section [{section}]; known: {', '.join(sorted(sections))}"
+            )
+        if not isinstance(table, dict):
+            raise InputError(f"{path}: [{section}] must be a table")
+        for key, value in table.items():
+            where = ALIASES.get((section, key), (section, key))
+            if where not in by_key:
+                known = sorted(k for s, k in by_key if s == section)
+                raise InputError(f"{path}: unknown key(s) [{key!r}] in [{section}]; known: {known}")
+            o = by_key[where]
+            values[o] = _resolved(o, from_toml(o, value), path.parent)
+    sc = Scenario(name=str(doc.get("name", path.stem)), path=path)
+    if "simulate" in doc:
+        sc = replace(sc, fleet=FleetSpec())
+    sc = with_values(sc, values)
+    if not sc.output.dir:
+        sc = replace(sc, output=replace(sc.output, dir=str(Path.cwd() / "results" / sc.name)))
+    sc = validated(sc, str(path))
     try:
-        config = CalibrationConfig(
-            **cal,
-            placement=PlacementOptions(**placement),
-            rsm=RsmOptions(**rsm),
-            trip_filter=TripFilter(**flt),
-        ).validated()
-    except (TypeError, InputError) as exc:
-        raise InputError(f"{path}: {exc}") from None
-    zones = None
-    if "zones" in trips or "zone_id_property" in trips:
-        zone_file = rel(trips.get("zones")) or TLC_ZONES
-        try:
-            zones = load_zone_map(zone_file, str(trips.get("zone_id_property", ID_PROPERTY)))
-        except InputError as exc:
-            raise InputError(f"{path}: [trips] zones: {exc}") from None
-    sim = dict(doc.get("simulate", {}))
-    if "zones" in trips and "zones" not in sim:  # the trips' zones are the regions too
-        sim["zones"] = str(rel(trips["zones"]))
-    sweep = _sweep_spec(path, sim, config) if "simulate" in doc else None
-    name = str(doc.get("name", path.stem))
-    out_dir = rel(doc.get("output", {}).get("dir")) or (Path.cwd() / "results" / name)
-    return Scenario(
-        path=path,
-        name=name,
-        osm=rel(network.get("osm")),
-        net=rel(network.get("net")),
-        netconvert_config=rel(network.get("netconvert_config")),
-        boundary=rel(network.get("boundary")),
-        trip_files=[rel(f) for f in files],
-        columns=dict(trips.get("columns", {})),
-        config=config,
-        out_dir=out_dir,
-        zones=zones,
-        raw=doc,
-        sweep=sweep,
+        sc.zone_map()  # a bad zone map is reported before any work
+    except InputError as exc:
+        raise InputError(f"{path}: [trips] zones: {exc}") from None
+    return sc
+
+
+def _resolved(o: Option, value: Any, base: Path) -> Any:
+    """A path setting's value relative to ``base`` made absolute (networks: only files)."""
+    if o.name == "networks" and o.group.cls is FleetSpec:
+        return tuple(v if v == "free" or v in METHODS else str((base / v).resolve()) for v in value)
+    if not o.spec.path or not value:
+        return value
+    if isinstance(value, tuple):
+        return tuple(str((base / v).resolve()) for v in value)
+    return str((base / value).resolve())
+
+
+def scenario_text(sc: Scenario, where: Path) -> str:
+    """``sc`` as a scenario file at ``where``: every setting, paths relative to it."""
+    lines = [f"name = {to_toml(sc.name)}"]
+    for section in dict.fromkeys(o.scenario_key[0] for o in OPTIONS):
+        if section == "simulate" and sc.fleet is None:
+            continue
+        rows = []
+        for o in OPTIONS:
+            if o.scenario_key[0] != section:
+                continue
+            value = value_at(sc, o)
+            if value is None or (o.spec.path and not value):
+                continue
+            rows.append(f"{o.scenario_key[1]} = {to_toml(_relative(o, value, where.parent))}")
+        if rows:
+            lines += ["", f"[{section}]", *rows]
+    return "\n".join(lines) + "\n"
+
+
+def _relative(o: Option, value: Any, base: Path) -> Any:
+    def rel(v: str) -> str:
+        if o.name == "networks" and (v == "free" or v in METHODS):
+            return v
+        return Path(os.path.relpath(Path(v).resolve(), base.resolve())).as_posix()
+
+    if not (o.spec.path or o.name == "networks" and o.group.cls is FleetSpec):
+        return value
+    return tuple(rel(v) for v in value) if isinstance(value, tuple) else rel(value)
+
+
+def save_scenario(sc: Scenario, path: str | Path) -> Path:
+    """Write ``sc`` as a scenario file that :func:`load_scenario` reads back as ``sc``."""
+    path = Path(path)
+    return write_text_atomic(path, scenario_text(sc, path))
+
+
+def scenario_from_values(
+    values: Mapping[Option, Any], fleet: bool, complete: bool = True
+) -> Scenario:
+    """A scenario of a command line's settings (the rest default), checked; paths made
+    absolute (``complete`` as in :func:`validated`). With ``fleet`` it runs the fleet only."""
+    sc = (
+        Scenario(fleet=FleetSpec(), calibration=CalibrationConfig(methods=()))
+        if fleet
+        else Scenario()
     )
-
-
-def run_scenario(
-    scenario: Scenario | str | Path,
-    out_dir: str | Path | None = None,
-    progress: bool = False,
-    plots: bool = True,
-    simulate: bool = True,
-) -> tuple[Calibration, dict]:
-    """Build the network, calibrate and write all outputs of a scenario, then run its
-    ``[simulate]`` sweep if it has one (and ``simulate`` is true)."""
-    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    net = sc.network_file(progress)
-    cal = calibrate(
-        net,
-        sc.trip_files,
-        sc.config,
-        boundary=sc.boundary,
-        columns=sc.columns,
-        progress=progress,
-        zones=sc.zones,
-    )
-    out = Path(out_dir or sc.out_dir)
-    written = write_outputs(cal, out, plots=plots, progress=progress)
-    if sc.sweep is not None and simulate:
-        written["sweep"] = run_scenario_sweep(sc, cal.network, out, progress)
-    return cal, written
-
-
-def scenario_requests(sc: Scenario, network, begin_s: float | None, end_s: float | None):
-    """The requests of a scenario's sweep: its trips, cleaned by its ``[filter]`` and placed by
-    its ``[calibration]`` matching settings, as its calibration does (``None``: no bound)."""
-    from .fleet.requests import build_requests
-
-    spec = sc.sweep or SweepSpec((1,), ("free",), SimulationConfig())
-    return build_requests(
-        network,
-        sc.trip_files,
-        begin_s or 0.0,
-        np.inf if end_s is None else end_s,
-        pool=sc.config.pool,
-        demand_scale=spec.demand_scale,
-        seed=spec.config.seed,
-        boundary=sc.boundary,
-        columns=sc.columns,
-        trip_filter=sc.config.trip_filter,
-        placement=sc.config.placement,
-        zones=sc.zones,
-    )
-
-
-def run_scenario_sweep(sc: Scenario, network, out: Path, progress: bool = False) -> Path:
-    """The ``[simulate]`` sweep on the weight files a calibration wrote into ``out``."""
-    from .fleet.requests import request_span
-    from .fleet.sweep import run_sweep
-
-    spec = sc.sweep
-    net = network if network is not None else load_network(sc.network_file(progress))
-    requests, routes, _ = scenario_requests(sc, net, spec.begin_s, spec.end_s)
-    begin, end = request_span(requests, spec.config.drain_s)
-    config = replace(
-        spec.config,
-        begin_s=begin if spec.begin_s is None else spec.begin_s,
-        end_s=end if spec.end_s is None else spec.end_s,
-    ).validated()
-    networks = [
-        TravelTimes.free_flow(net)
-        if name == "free"
-        else TravelTimes.from_weight_file(out / weight_file_name(name), net, name)
-        for name in spec.networks
-    ]
-    run_sweep(
-        net,
-        requests,
-        routes,
-        config,
-        spec.fleets,
-        networks,
-        out / "simulation",
-        tune_speeds=spec.tune_speeds,
-        progress=progress,
-        cluster=sc.config.cluster,
-    )
-    return out / "simulation" / "sweep.csv"
+    cwd = Path.cwd()
+    sc = with_values(sc, {o: _resolved(o, v, cwd) for o, v in values.items()})
+    return validated(sc, None, complete)

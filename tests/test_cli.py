@@ -1,5 +1,6 @@
 import gzip
 import json
+import re
 import subprocess
 import sys
 
@@ -169,7 +170,7 @@ def test_bad_input_gives_one_line_and_exit_2(midtown_net, midtown_trips, tmp_pat
             out,
             "-q",
         ),
-        "unknown method",
+        "--methods values must each be one of mfm, ssm, asm, rsm",
         "xyz",
     )
     plain = tmp_path / "plain.net.xml"
@@ -195,7 +196,7 @@ def test_bad_input_gives_one_line_and_exit_2(midtown_net, midtown_trips, tmp_pat
             out,
             "-q",
         ),
-        "divide 1440",
+        "--period-min must divide a day (1440 min)",
     )
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text('[network]\nosm = "x.osm"\n[calibration]\nperiod = 30\n')
@@ -283,25 +284,24 @@ def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
         tmp_path / "o",
         "-q",
     )
-    _assert_clean_error(proc, "RSM strengths must be non-negative")
+    _assert_clean_error(proc, "--rsm-strength must be non-negative, got -1")
     bad = tmp_path / "bad_rsm.toml"
     cases = (
-        ("rsm_inner_folds = 1", "rsm_inner_folds must be at least 2"),
-        ("rsm_stop_errors = 0", "rsm_stop_errors must be positive"),
+        ("rsm_inner_folds = 1", "[calibration] rsm_inner_folds must be at least 2, got 1"),
+        ("rsm_stop_errors = 0", "rsm_stop_errors must be positive, got 0.0"),
         ('rsm_kappa = "high"', "rsm_kappa must be a number, got 'high'"),
-        ("rsm_huber_grid_s = [120, -1]", "Huber deltas must be positive seconds (inf: squares)"),
-        ('rsm_huber_grid_s = ["wide"]', "(inf: squares): rsm_huber_grid_s got ['wide']"),
-        ("rsm_huber_s = 0", "positive seconds (inf: squares): rsm_huber_s got 0"),
+        ("rsm_huber_grid_s = [120, -1]", "rsm_huber_grid_s values must each be positive"),
+        ('rsm_huber_grid_s = ["wide"]', "rsm_huber_grid_s values must each be a number"),
+        ("rsm_huber_s = 0", "rsm_huber_s must be positive, got 0.0"),
         ("rsm_window_periods = 0", "rsm_window_periods must be at least 1"),
-        ("rsm_smoothings = [0, -10]", "RSM smoothings must be non-negative numbers"),
-        (
-            "rsm_smoothing = -1",
-            "RSM smoothings must be non-negative numbers, got [0.0, 10.0, 100.0, -1]",
-        ),
-        ("rsm_smoothings = []", "RSM smoothings must be non-negative numbers, got []"),
+        ("rsm_smoothings = [0, -10]", "rsm_smoothings values must each be non-negative"),
+        ("rsm_smoothing = -1", "rsm_smoothing must be non-negative, got -1.0"),
+        ("rsm_smoothings = []", "rsm_smoothings must hold at least one value, got []"),
         ("rsm_window_periods = 2.5", "rsm_window_periods must be a whole number, got 2.5"),
         ("folds = 2.5", "folds must be a whole number, got 2.5"),
-        ("jobs = -2", "jobs must be 0 (one per core) or a number of processes, got -2"),
+        ("jobs = -2", "[calibration] jobs must be 0 or more, got -2"),
+        ('cell_m = "wide"', "[calibration] cell_m must be a number, got 'wide'"),
+        ("[filter]\nmin_speed_mph = -1", "[filter] min_speed_mph must be non-negative, got -1.0"),
     )
     for line, message in cases:
         bad.write_text(
@@ -317,7 +317,10 @@ def test_bad_simulate_options(midtown_net, midtown_trips, tmp_path):
         (["--fleet", "5", "--begin", "25:99"], ("--begin", "HH:MM")),
         (["--fleet", "5", "--begin", "10:00", "--end", "09:00"], ("begin", "end")),
         (["--fleet", "5", "--speed-correction", "fast"], ("--speed-correction",)),
-        (["--fleet", "5", "--demand-scale", "-2"], ("demand scale",)),
+        (["--fleet", "5", "--demand-scale", "-2"], ("--demand-scale must be positive",)),
+        (["--fleet", "5", "--batch-s", "0.5"], ("--batch-s must be at least 1, got 0.5",)),
+        (["--fleet", "5", "--max-wait-s", "soon"], ("--max-wait-s expects a number",)),
+        (["--fleet", "5", "--signals", "green"], ("--signals must be one of actuated",)),
         (["--fleet", "5", "--weights", tmp_path / "none.xml"], ("weight file",)),
     )
     for extra, words in cases:
@@ -384,3 +387,59 @@ def test_every_subcommand_takes_q():
 
     progs = [p.prog for p in leaves(build_parser()) if "-q" not in p._option_string_actions]
     assert progs == []
+
+
+def _same_files(a, b, skip=("summary.json", "timing.json", "kpis.json")):
+    """Every file of ``a`` has the bytes of ``b``'s; the skipped ones (they hold wall times)
+    are compared without their timing fields, SUMO's own logs (``.sumo/``) not at all."""
+
+    def files(d):
+        return sorted(
+            p.relative_to(d) for p in d.rglob("*") if p.is_file() and ".sumo" not in p.parts
+        )
+
+    names = files(a)
+    assert names == files(b)
+    for name in names:
+        if name.name in skip:
+            left, right = (json.loads((d / name).read_text()) for d in (a, b))
+            for d in (left, right):
+                for key in ("timings_s", "wall_s", "real_time_factor", "software", "timing"):
+                    d.pop(key, None)
+            assert left == right, name
+        elif name.name == "tripinfo.xml":  # SUMO's header comment says when it ran
+            left, right = (
+                re.sub(r"<!--.*?-->", "", (d / name).read_text(), count=1, flags=re.S)
+                for d in (a, b)
+            )
+            assert left == right
+        else:
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_save_config_is_a_scenario_that_reruns_the_command(midtown_net, midtown_trips, tmp_path):
+    saved = tmp_path / "cal.toml"
+    out = tmp_path / "cal"
+    argv = ["calibrate", "--net", midtown_net, "--trips", midtown_trips, "--out", out, "-q"]
+    argv += ["--methods", "mfm,ssm", "--folds", "2", "--rsm-kappa", "0.2", "--no-plots"]
+    assert cli(*argv, "--save-config", saved).returncode == 0
+    text = saved.read_text()
+    assert "rsm_kappa = 0.2" in text and 'methods = ["mfm", "ssm"]' in text
+    assert "plots = false" in text and "[simulate]" not in text
+    again = tmp_path / "again"
+    proc = cli("run", saved, "--out", again, "-q")
+    assert proc.returncode == 0, proc.stderr
+    _same_files(out, again)
+
+    fleet_saved = tmp_path / "fleet.toml"
+    fleet = tmp_path / "fleet"
+    argv = ["simulate", "--net", midtown_net, "--trips", midtown_trips, "--fleet", "20"]
+    argv += ["--weights", out / "weights_ssm.xml.gz", "--speed-correction", "1.2"]
+    argv += ["--batch-s", "20", "--out", fleet, "-q", "--save-config", fleet_saved]
+    assert cli(*argv).returncode == 0
+    text = fleet_saved.read_text()
+    assert "methods = []" in text and "batch_s = 20.0" in text and "fleets = [20]" in text
+    again = tmp_path / "fleet_again"
+    proc = cli("run", fleet_saved, "--out", again, "-q")
+    assert proc.returncode == 0, proc.stderr
+    _same_files(fleet, again)

@@ -205,7 +205,8 @@ def test_local_workers_and_the_scenario_key(grid_net, trips_file, tmp_path):
     good.write_text(head + '[cluster]\naddress = "local:2"\n')
     assert load_scenario(good).config.cluster == "local:2"
     bad.write_text(head + '[cluster]\naddress = "my-laptop"\n')
-    with pytest.raises(InputError, match=r"bad\.toml: cluster address 'my-laptop'"):
+    message = r"bad\.toml: \[cluster\] address must be tcp://HOST:PORT.*got 'my-laptop'"
+    with pytest.raises(InputError, match=message):
         load_scenario(bad)
 
 

@@ -386,7 +386,8 @@ def test_taxis_route_by_plain_astar_on_a_network_with_crossings(tmp_path):
 
 
 def test_scenario_requests_use_the_scenarios_filter_and_matching(midtown_net, root, tmp_path):
-    from sumo_scaling.scenario import load_scenario, scenario_requests
+    from sumo_scaling.run import fleet_requests
+    from sumo_scaling.scenario import load_scenario
 
     trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
     net = load_network(midtown_net)
@@ -397,7 +398,7 @@ def test_scenario_requests_use_the_scenarios_filter_and_matching(midtown_net, ro
             f'[network]\nnet = "{midtown_net}"\n[trips]\nfiles = ["{trips}"]\n'
             f'[calibration]\nmethods = ["mfm"]\n{extra}\n[simulate]\nbegin = "21:00"\n'
         )
-        return scenario_requests(load_scenario(path), net, BEGIN, END)
+        return fleet_requests(load_scenario(path), net, BEGIN, END)
 
     base, _, dropped = requests("")
     slow, _, slow_dropped = requests("[filter]\nmax_path_speed_mph = 8.0")

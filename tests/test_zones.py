@@ -452,7 +452,7 @@ def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_pat
     from sumo_scaling.scenario import load_scenario
 
     sc = load_scenario(DATA.parent / "manhattan-2024-01-green.toml")
-    assert sc.zones is not None and len(sc.zones) == 263
+    assert len(sc.zone_map()) == 263
     out = tmp_path / "green"
     argv = ["calibrate", "--net", str(manhattan_net), "--trips", str(sc.trip_files[0])]
     argv += ["--methods", "mfm", "--folds", "0", "--pool", "weekdays", "--out", str(out), "-q"]
@@ -482,8 +482,8 @@ def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_pat
 @pytest.mark.parametrize(
     "flags, message",
     [
-        (["--zone-points", "0"], "zone_points must be at least 1, got 0"),
-        (["--zone-routes", "0"], "zone_routes must be at least 1, got 0"),
+        (["--zone-points", "0"], "--zone-points must be at least 1, got 0"),
+        (["--zone-routes", "0"], "--zone-routes must be at least 1, got 0"),
     ],
 )
 def test_bad_zone_flags_are_one_line_errors(
@@ -500,7 +500,7 @@ def test_bad_zone_flags_are_one_line_errors(
     "options, message",
     [
         ({"zone_draw_m": -1.0}, "zone_draw_m must be non-negative, got -1.0"),
-        ({"zone_window_m": float("nan")}, "zone_window_m must be non-negative, got nan"),
+        ({"zone_window_m": float("nan")}, "zone_window_m must be a number, got nan"),
         ({"zone_placement": "nearest"}, "zone_placement must be one of distance, soft"),
     ],
 )

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..core.settings import setting
 from .edge_groups import solve_grouped
 from .methods import Fit, fill, observed_fit, used_columns
 from .problem import EdgeTerms
@@ -40,17 +41,39 @@ class RsmOptions:
     score curve, so is every stronger one (``inf`` walks the whole grid); μ is walked alike.
     """
 
-    strengths: tuple[float, ...] = (0.0, 10.0, 100.0, 1000.0)
-    strength: float | None = None
-    huber_grid_s: tuple[float, ...] = (60.0, 120.0, 240.0, np.inf)
-    huber_s: float | None = None
-    smoothings: tuple[float, ...] = (0.0, 10.0, 100.0)
-    smoothing: float | None = None
-    window_periods: int = 6
-    kappa: float = 0.1
-    inner_folds: int = 2
-    inner_rounds: int = 1
-    stop_errors: float = 3.0
+    strengths: tuple[float, ...] = setting(
+        (0.0, 10.0, 100.0, 1000.0),
+        "grid of the regularisation strength λ searched by inner cross-validation",
+        low=0,
+    )
+    strength: float | None = setting(
+        None, "fixed λ (none: chosen from the grid by inner cross-validation)", low=0
+    )
+    huber_grid_s: tuple[float, ...] = setting(
+        (60.0, 120.0, 240.0, np.inf),
+        "grid of the Huber loss's δ searched by inner cross-validation (inf: squares)",
+        unit="s",
+        above=0,
+    )
+    huber_s: float | None = setting(
+        None, "fixed δ (inf: squares; none: chosen from the grid)", unit="s", above=0
+    )
+    smoothings: tuple[float, ...] = setting(
+        (0.0, 10.0, 100.0),
+        "grid of the smoothing μ between neighbouring periods' edge times (0: periods alone)",
+        low=0,
+    )
+    smoothing: float | None = setting(None, "fixed μ (none: chosen from the grid)", low=0)
+    window_periods: int = setting(6, "consecutive periods fitted jointly", low=1)
+    kappa: float = setting(0.1, "weight of the cell level against the edge level", above=0)
+    inner_folds: int = setting(2, "inner splits of each period's training trips", low=2)
+    inner_rounds: int = setting(1, "inner splits held out in turn (1: one validation split)", low=1)
+    stop_errors: float = setting(
+        3.0,
+        "the λ and μ walks stop at a score this many standard errors above the best (inf: the "
+        "whole grid)",
+        above=0,
+    )
 
 
 class RsmProblem:

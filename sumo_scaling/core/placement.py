@@ -22,8 +22,9 @@ from .matching import Candidates, EdgeMatcher
 from .network import Network
 from .progress import status
 from .routing import MixedRoutes, Router, Routes
+from .settings import setting
 from .trips import MPH_TO_MPS, TripFilter
-from .zone_placement import ZonePoints, choose_points
+from .zone_placement import ZONE_PLACEMENTS, ZonePoints, choose_points
 
 
 @dataclass(frozen=True)
@@ -40,15 +41,36 @@ class PlacementOptions:
     ``zone_draw_m`` bucket draw alike (0: each trip its own draw).
     """
 
-    candidates: int = 4
-    match_radius_m: float = 100.0
-    match_tolerance_m: float = 30.0
-    zone_points: int = 32
-    zone_placement: str = "distance"
-    zone_window_m: float = 100.0
-    zone_max_gap_m: float = 500.0
-    zone_routes: int = 4
-    zone_draw_m: float = 200.0
+    candidates: int = setting(4, "edges a coordinate is matched to at most", low=1)
+    match_radius_m: float = setting(
+        100.0, "radius within which a coordinate's edges are searched", unit="m", above=0
+    )
+    match_tolerance_m: float = setting(
+        30.0, "edges farther than the nearest plus this are left out", unit="m", low=0
+    )
+    zone_points: int = setting(32, "candidate end points per zone", low=1)
+    zone_placement: str = setting(
+        "distance",
+        "how a zone-level trip's ends are placed in its zones: by its metered distance, as the "
+        "mean of several routes near it (soft), at random, or at the zones' centres",
+        choices=ZONE_PLACEMENTS,
+    )
+    zone_window_m: float = setting(
+        100.0, "routes within this of the meter count as matching it", unit="m", low=0
+    )
+    zone_max_gap_m: float = setting(
+        500.0, "with no route in the window, the closest within this", unit="m", low=0
+    )
+    zone_routes: int = setting(
+        4, "candidate routes per trip whose weighted mean is its row (soft placement)", low=1
+    )
+    zone_draw_m: float = setting(
+        200.0,
+        "trips of one zone pair whose meters fall in one bucket of this width share their "
+        "draw (0: each trip its own)",
+        unit="m",
+        low=0,
+    )
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from .geojson import inside_rings, load_boundary
 from .layouts import TIME_FIELDS, Layout, resolve_layout
 from .network import Network
 from .progress import progress_bar
+from .settings import setting
 
 MPH_TO_MPS = 0.44704
 MILE_M = 1609.344
@@ -55,12 +56,20 @@ class TripFilter:
     ISO 8601, the TLC's own).
     """
 
-    min_speed_mph: float = 1.0
-    max_speed_mph: float = 55.0
-    max_path_speed_mph: float = 55.0
-    timezone: str = "America/New_York"
-    area_margin_m: float = 500.0
-    time_format: str = ""
+    min_speed_mph: float = setting(1.0, "trips recorded slower are dropped", unit="mph", low=0)
+    max_speed_mph: float = setting(55.0, "trips recorded faster are dropped", unit="mph", above=0)
+    max_path_speed_mph: float = setting(
+        55.0, "trips faster than this on their route are dropped", unit="mph", above=0
+    )
+    timezone: str = setting("America/New_York", "time zone of naive times", key="trips.timezone")
+    area_margin_m: float = setting(
+        500.0, "trip ends this far outside the network's area are dropped", unit="m", low=0
+    )
+    time_format: str = setting(
+        "",
+        "strftime format of text times, such as '%m/%d/%Y %H:%M' (empty: ISO 8601)",
+        key="trips.time_format",
+    )
 
 
 def _is_parquet(path: Path) -> bool:

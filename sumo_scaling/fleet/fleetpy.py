@@ -23,11 +23,12 @@ import pandas as pd
 import pyproj
 
 from ..core.clock import seconds_of_day
-from ..core.errors import InputError
+from ..core.errors import InputError, require_file
 from ..core.network import Network
+from ..core.results import CalibrationResult
 from ..core.weights import TravelTimes
-from .operator import MAX_CANDIDATES, OperatorParams
-from .simulation import SimulationConfig
+from .config import OperatorParams, SimulationConfig
+from .operator import MAX_CANDIDATES
 
 EDGE_TIMES_FILE = "edges_td_att.csv"
 DEMAND_FILE = "requests.csv"
@@ -342,29 +343,16 @@ def scenario_tables(
     return constant_table, scenarios
 
 
-def calibration_network(summary: dict, net_file: str | Path | None = None) -> Network:
-    """The network a calibration was fitted on (its ``summary.json``'s), or ``net_file``."""
+def calibration_network(cal: CalibrationResult, net_file: str | Path | None = None) -> Network:
+    """The network a calibration was fitted on, or ``net_file``."""
     from ..core.network import load_network
 
+    net_file = net_file or cal.network_file
     if net_file is None:
-        if "network" not in summary:
-            raise InputError("the calibration's summary.json names no network; give --net")
-        net_file = summary["network"]
+        raise InputError("the calibration's summary.json names no network; give --net")
     if not Path(net_file).is_file():
         raise InputError(f"network file {net_file} not found; give --net")
     return load_network(net_file)
-
-
-def _summary(calibration_dir: Path) -> dict:
-    import json
-
-    path = calibration_dir / "summary.json"
-    if not path.is_file():
-        raise InputError(f"{calibration_dir} is not a calibration directory (no summary.json)")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise InputError(f"{path} is not valid JSON: {exc}") from None
 
 
 def export_fleetpy(
@@ -380,21 +368,13 @@ def export_fleetpy(
 ) -> Path:
     """Write a calibration's ``method`` times as a FleetPy network folder at ``out_dir``; with
     ``trips``, its trips as the requests of a FleetPy scenario (see :func:`write_fleetpy`)."""
-    from ..core.weights import weight_file_name
-
-    cal = Path(calibration_dir)
-    summary = _summary(cal)
-    weights = cal / weight_file_name(method)
-    if not weights.is_file():
-        raise InputError(f"{cal} holds no weight file of method {method!r} ({weights.name})")
-    network = calibration_network(summary, net_file)
-    times = TravelTimes.from_weight_file(weights, network)
+    cal = CalibrationResult.load(calibration_dir)
+    network = calibration_network(cal, net_file)
+    times = TravelTimes.from_weight_file(cal.weight_file(method), network)
     requests = None
     if trips:
-        trip_table = cal / "trips.parquet"
-        if not trip_table.is_file():
-            raise InputError(f"{cal} holds no trips.parquet")
-        pool = summary.get("config", {}).get("pool", "none")
+        trip_table = require_file(cal.trips_file, "calibration trips")
+        pool = cal.summary.get("config", {}).get("pool", "none")
         requests = calibration_requests(network, pd.read_parquet(trip_table), pool)
     return write_fleetpy(network, times, out_dir, requests, fleets, operator, drain_s, network_type)
 

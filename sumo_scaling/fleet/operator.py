@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import dijkstra
 from ..core.geojson import inside_rings
 from ..core.network import Network
 from ..core.routing import closing_arcs
+from .config import OperatorParams
 
 #: Shortest edge a taxi waits on: room for a pickup and a drop-off stop more than a vehicle apart.
 MIN_WAIT_EDGE_M = 20.0
@@ -28,35 +29,6 @@ MIN_STOP_GAP_M = 10.0
 
 #: Vehicles considered per request: the nearest ones by estimated pickup time.
 MAX_CANDIDATES = 30
-
-
-@dataclass(frozen=True)
-class OperatorParams:
-    """The paper's operator (money in $, distances in km).
-
-    ``pickup_quantile``: a pickup is planned only if it comes by its deadline even when it runs
-    as late against plan as this quantile of the operator's recent pickups (0: plans as if
-    exact, as in the paper's own simulator).
-    """
-
-    batch_s: float = 30.0
-    max_wait_s: float = 360.0
-    pickup_quantile: float = 0.95
-    rebalance_s: float = 1800.0
-    fare_per_request: float = 0.5
-    fare_per_km: float = 0.5
-    cost_per_km: float = 0.25
-    cost_per_vehicle_day: float = 25.0
-
-    def profit(self, served, occupied_km, driven_km, vehicle_days: float = 0.0):
-        """ζ·served + f_D·km with customer − c_D·km driven − c_F·vehicle-days (the paper's)."""
-        fares = self.fare_per_request * served + self.fare_per_km * occupied_km
-        return fares - self.cost_per_km * driven_km - self.cost_per_vehicle_day * vehicle_days
-
-    def pair_profit(self, od_m: np.ndarray, pickup_m: np.ndarray) -> np.ndarray:
-        """What serving one request adds: ζ + f_D·d_od − c_D·(d_pickup + d_od)."""
-        od_km, pickup_km = od_m / 1000.0, pickup_m / 1000.0
-        return self.profit(1, od_km, pickup_km + od_km)
 
 
 @dataclass(frozen=True)

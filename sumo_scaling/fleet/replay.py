@@ -26,7 +26,7 @@ from ..core.network import Network
 from ..core.routing import end_fractions, findroute_on_weights
 from ..core.tripinfo import read_tripinfo
 from ..core.weights import TravelTimes
-from .simulation import SimulationConfig
+from .config import SimulationConfig
 from .sumo import set_edge_speeds, start_sumo, sumo_message
 
 DRAIN_S = 3600.0

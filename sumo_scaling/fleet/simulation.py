@@ -12,26 +12,23 @@ from __future__ import annotations
 
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
-from ..core.clock import DAY_S
-from ..core.errors import InputError
 from ..core.network import Network
 from ..core.progress import progress_bar
 from ..core.tripinfo import empty_tripinfo, read_teleports, read_tripinfo
 from ..core.weights import TravelTimes
 from ..core.zones import region_rings
+from .config import SimulationConfig
 from .dispatcher import Dispatcher
 from .kpis import SimulationResult, kpi_dict, request_table, vehicle_table, write_results
 from .ledger import FleetState, RequestLedger
-from .operator import FleetController, OperatorParams
+from .operator import FleetController
 from .rebalancer import Rebalancer
-from .signals import validate_signals
 from .sumo import (
     ErrorLog,
     SumoTaxis,
@@ -40,64 +37,6 @@ from .sumo import (
     taxi_ids,
     write_landmarks,
 )
-
-
-@dataclass(frozen=True)
-class SimulationConfig:
-    """Parameters of one fleet simulation (times in seconds from midnight of the simulated day).
-
-    ``meso``: SUMO's mesoscopic model (micro otherwise), with segments of ``meso_segment_m``
-    (short, so that vehicles depart and arrive where they should); ``cell_m``: side of the
-    rebalancing regions, unless ``zones`` names a GeoJSON of them; ``signals``: the signal
-    programs of micro (:mod:`.signals`); ``driver_sigma``: Krauss's driver imperfection (0: no
-    random slowing, which the calibrated times do not hold either); ``speed_correction``: factor
-    on every edge speed where no tuned driving times are given; ``max_open_per_vehicle``:
-    requests a taxi may hold (one deferred while busy); ``first_margin_s``: how far ahead of its
-    deadline a pickup is planned until the operator has seen enough pickups to learn that margin
-    (``operator.pickup_quantile``); ``drain_s``: time after the last request
-    of a run whose end is not given.
-    """
-
-    fleet: int = 100
-    begin_s: float = 0.0
-    end_s: float = float(DAY_S)
-    seed: int = 0
-    meso: bool = True
-    meso_segment_m: float = 10.0
-    signals: str = "actuated"
-    driver_sigma: float = 0.0
-    operator: OperatorParams = OperatorParams()
-    cell_m: float = 1000.0
-    zones: str = ""
-    pickup_duration_s: float = 0.0
-    dropoff_duration_s: float = 0.0
-    speed_correction: float = 1.0
-    max_open_per_vehicle: int = 2
-    first_margin_s: float = 0.0
-    drain_s: float = 1800.0
-
-    def validated(self) -> SimulationConfig:
-        if int(self.fleet) != self.fleet or self.fleet < 1:
-            raise InputError(f"fleet must be a positive whole number, got {self.fleet}")
-        if not self.end_s > self.begin_s >= 0:
-            raise InputError(f"need 0 <= begin < end, got {self.begin_s} and {self.end_s}")
-        op = self.operator
-        if not (op.batch_s >= 1 and op.max_wait_s > 0 and op.rebalance_s > 0):
-            raise InputError("batch_s must be at least 1 s, max_wait_s and rebalance_s positive")
-        if not 0 <= op.pickup_quantile < 1:
-            raise InputError(f"pickup_quantile must be in [0, 1), got {op.pickup_quantile}")
-        if not (self.speed_correction > 0 and self.cell_m > 0 and self.meso_segment_m > 0):
-            raise InputError("speed_correction, cell_m and meso_segment_m must be positive")
-        validate_signals(self.signals)
-        if not 0 <= self.driver_sigma <= 1:
-            raise InputError(f"driver_sigma must be between 0 and 1, got {self.driver_sigma}")
-        if self.max_open_per_vehicle < 1:
-            raise InputError("max_open_per_vehicle must be at least 1")
-        if not (self.drain_s >= 0 and self.first_margin_s >= 0):
-            raise InputError("drain_s and first_margin_s must be non-negative")
-        if self.zones:
-            region_rings(self.zones)  # a clear error now rather than once SUMO runs
-        return self
 
 
 def simulate(

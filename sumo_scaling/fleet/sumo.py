@@ -16,7 +16,7 @@ from .operator import FleetController
 from .signals import write_signals
 
 if TYPE_CHECKING:
-    from .simulation import SimulationConfig
+    from .config import SimulationConfig
 
 
 def _vtype_file(path: Path, config: SimulationConfig) -> Path:

@@ -15,15 +15,16 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import pandas as pd
 
-from ..core.errors import InputError, SumoError, require_file
+from ..core.errors import SumoError, require_file
 from ..core.files import open_text_output, write_atomic, write_text_atomic
 from ..core.network import Network, load_network, sumo_binary
+from ..core.results import CalibrationResult
 from ..core.tripinfo import read_tripinfo
-from ..core.weights import TravelTimes, weight_file_name
+from ..core.weights import TravelTimes
+from .config import SimulationConfig
 from .replay import replay_table
 from .requests import requests_from_calibration
 from .signals import write_signals
-from .simulation import SimulationConfig
 from .tuning import SpeedTuning, TuningOptions, tune_window
 
 
@@ -168,18 +169,11 @@ def calibration_inputs(
 ) -> tuple[Network, TravelTimes, pd.DataFrame, Path]:
     """The network, the method's edge times, the requests (the calibration's trips) and the
     weight file of a calibration's output directory."""
-    cal = Path(calibration_dir)
-    summary = json.loads(require_file(cal / "summary.json", "calibration summary").read_text())
-    methods = list(summary.get("methods", {}))
-    if method not in methods:
-        raise InputError(
-            f"{cal}: no method {method!r} was calibrated there (it has {', '.join(methods)})"
-        )
-    weights = require_file(cal / weight_file_name(method), f"{method} weight file")
-    network = load_network(net_file or summary["network"])
-    trips = pd.read_parquet(require_file(cal / "trips.parquet", "calibration trips"))
-    period_s = 60.0 * float(summary["config"]["period_min"])
-    requests = requests_from_calibration(trips, network, period_s)
+    cal = CalibrationResult.load(calibration_dir)
+    weights = cal.weight_file(method)
+    network = load_network(net_file or cal.network_file)
+    trips = pd.read_parquet(require_file(cal.trips_file, "calibration trips"))
+    requests = requests_from_calibration(trips, network, cal.period_s)
     return network, TravelTimes.from_weight_file(weights, network, method), requests, weights
 
 

@@ -17,8 +17,9 @@ from ..core.cluster import connect, map_tasks
 from ..core.files import write_atomic, write_table, write_text_atomic
 from ..core.network import Network
 from ..core.weights import TravelTimes
+from .config import SimulationConfig
 from .plots import plot_fleet_sweep
-from .simulation import SimulationConfig, simulate
+from .simulation import simulate
 from .tuning import TuningOptions, tune_window
 
 

@@ -36,8 +36,8 @@ from ..core.clock import format_clock
 from ..core.errors import InputError
 from ..core.network import Network
 from ..core.weights import TravelTimes
+from .config import SimulationConfig
 from .replay import Traversals, replay, replay_table
-from .simulation import SimulationConfig
 
 
 @dataclass(frozen=True)
