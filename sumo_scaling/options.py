@@ -205,7 +205,7 @@ def add_flags(
             continue
         if o.spec.choices and o.kind == "str":
             text += f"; {', '.join(o.spec.choices)}"
-        shown = "" if o.dest in required else _shown(default, o.kind)
+        shown = "" if o.dest in required else shown_value(default, o.kind)
         parser.add_argument(
             o.flag,
             dest=o.dest,
@@ -231,11 +231,11 @@ def _metavar(o: Option) -> str:
     }.get(o.kind, "TEXT")
 
 
-def _shown(value: Any, kind: str) -> str:
+def shown_value(value: Any, kind: str) -> str:
     if value is None:
         return "none"
     if kind in ("floats", "ints", "words"):
-        return ",".join(_shown(v, "float") for v in value)
+        return ",".join(shown_value(v, "float") for v in value)
     if kind == "pairs":
         return ",".join(f"{k}={v}" for k, v in value.items())
     if isinstance(value, float):
