@@ -13,6 +13,7 @@ from pathlib import Path
 from .calibration.config import METHODS
 from .core.clock import POOLS, format_clock
 from .core.errors import InputError, SumoError
+from .core.log import log_to_stderr, warn
 from .options import Option, add_flags, values_from_args
 
 EXIT_INPUT = 2
@@ -106,12 +107,6 @@ def _print_summary(summary: dict, out: Path) -> None:
                     f"{method:8} {kind:10} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
                     f"{r['exact_share']:11.2%}"
                 )
-        for fail in res.get("failed_fits", []):
-            print(
-                f"warning: {method} failed on the period beginning {fail['period_begin_s']:.0f} s"
-                f" (fold {fail['fold']}): {fail['error']}; MFM's factor used there",
-                file=sys.stderr,
-            )
     print(f"outputs in {out}")
 
 
@@ -122,7 +117,7 @@ def _print_fleet(fleet, sc) -> None:
         print(f"fleet sweep written to {fleet.out_dir}")
         incomplete = fleet.sweep[~fleet.sweep.complete.astype(bool)]
         for _, row in incomplete.iterrows():
-            print(f"run incomplete: {row.network} with {row.fleet} taxis", file=sys.stderr)
+            warn(f"run incomplete: {row.network} with {row.fleet} taxis")
         return
     if fleet.replay is not None:
         print(_replay_line(fleet.replay))
@@ -135,7 +130,7 @@ def _print_fleet(fleet, sc) -> None:
         f"{fleet.wall_s:.0f} s ({k['simulated_s'] / max(fleet.wall_s, 1e-9):.0f}x real time)"
     )
     if not k["complete"]:
-        print(f"run incomplete: {k['failure']}", file=sys.stderr)
+        warn(f"run incomplete: {k['failure']}")
     print(f"results written to {fleet.out_dir}")
 
 
@@ -446,6 +441,7 @@ def _error(message: str, bars: bool) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    log_to_stderr()
     bars = not getattr(args, "quiet", True)
     try:
         args.func(args)

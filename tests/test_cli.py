@@ -443,3 +443,24 @@ def test_save_config_is_a_scenario_that_reruns_the_command(midtown_net, midtown_
     proc = cli("run", fleet_saved, "--out", again, "-q")
     assert proc.returncode == 0, proc.stderr
     _same_files(fleet, again)
+
+
+def test_warnings_go_through_one_logger_as_one_line_each(monkeypatch, capsys):
+    import logging
+    import warnings
+
+    from sumo_scaling.core import log
+
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    monkeypatch.setattr(log.LOGGER, "handlers", [])
+    monkeypatch.setattr(log.LOGGER, "propagate", True)
+    log.log_to_stderr()
+    log.warn("rsm failed on the period beginning 0 s")
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = log._show_warning
+        warnings.warn("a library's warning", UserWarning, stacklevel=1)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "sumo-scaling: warning: rsm failed on the period beginning 0 s"
+    assert lines[1].startswith("sumo-scaling: warning: a library's warning (UserWarning in ")
+    assert len(lines) == 2 and log.LOGGER.level == logging.WARNING

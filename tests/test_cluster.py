@@ -186,7 +186,8 @@ def test_an_unreachable_scheduler_is_one_line_in_time(grid_net, trips_file, tmp_
     proc = _calibrate_cli(grid_net, trips_file, tmp_path / "o", "--cluster", "my-laptop")
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and lines == [
-        "sumo-scaling: error: cluster address 'my-laptop': use tcp://HOST:PORT or local:N"
+        "sumo-scaling: error: --cluster must be tcp://HOST:PORT, HOST:PORT or local:N (N >= 1 "
+        "workers), got 'my-laptop'"
     ], proc.stderr
 
 

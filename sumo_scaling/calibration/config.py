@@ -14,10 +14,8 @@ from ..core.placement import PlacementOptions
 from ..core.settings import SettingError, check_settings, setting
 from ..core.trips import TripFilter
 from .periods import validate_period
+from .registry import DEFAULT_SOLVER, METHODS, SOLVERS
 from .rsm import RsmOptions
-from .solvers import DEFAULT_SOLVER, SOLVERS
-
-METHODS = ("mfm", "ssm", "asm", "rsm")
 
 
 @dataclass(frozen=True)

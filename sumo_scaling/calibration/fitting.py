@@ -3,19 +3,18 @@ process or in worker processes."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.cluster import forked_as_completed, map_tasks
+from ..core.executor import Executor
 from ..core.progress import progress_bar
 from .methods import Fit, fill, fit_edges
 from .problem import EdgeTerms, FitProblem
+from .registry import REGISTRY
 from .route_factors import factor_once
 from .rsm import RsmOptions, RsmProblem
 from .rsm_choice import choose_rsm, choose_shared, shared_inner_folds
@@ -24,8 +23,6 @@ from .solvers import FitError
 
 #: What a solver's failure on a period raises.
 FAILURES = (FitError, ValueError, ArithmeticError)
-#: Relative cost per method (the fit benchmark), to start the longest jobs first.
-_COST = {"mfm": 0.01, "asm": 0.3, "ssm": 1.0, "rsm": 2.5}
 
 
 def fit_period(
@@ -41,7 +38,7 @@ def fit_period(
     ``seed``: RSM's inner folds; ``ssm``: SSM's fit of the same trips with Clarabel, which is
     RSM's when RSM chooses λ = 0 with squares.
     """
-    if method != "rsm":
+    if not REGISTRY[method].windowed:
         a_avg, t_avg = problem.averaged()
         return fill(fit_edges(method, a_avg, t_avg, problem.edges, solver), problem.edges)
     return fit_rsm_window([problem], rsm, seed, [ssm])[0]
@@ -97,7 +94,7 @@ class FitJob:
     inner: tuple[int, ...] = ()
 
     def cost(self) -> float:
-        return self.nnz * sum(_COST[m] for m in self.methods)
+        return self.nnz * sum(REGISTRY[m].cost for m in self.methods)
 
     def training(self, fold: int) -> list[np.ndarray | None]:
         """Each period's trips to fit in ``fold``, as positions among its rows; None where it
@@ -348,32 +345,21 @@ def run_jobs(
     jobs: list[FitJob],
     runner: FitRunner,
     trips: FitProblem,
-    n_workers: int = 0,
-    client: Any = None,
-    progress: bool = False,
+    executor: Executor = Executor(),
 ) -> Iterator[FitResult]:
-    """Every fit of ``jobs`` on ``trips``, in the order they finish: as tasks of a Dask
-    ``client`` if given (:func:`sumo_scaling.core.cluster.connect`), else in ``n_workers`` local
-    processes (0: one per core; 1: this process). A job's trips are copied out by the process
-    that fits them, or just before they are sent to a Dask worker, two jobs per worker (thread)
-    ahead, so that memory holds the trips about once."""
+    """Every fit of ``jobs`` on ``trips``, in the order they finish, on ``executor`` (local
+    processes: at most one per job). A job's trips are copied out by the process that fits
+    them, or just before they are sent to a Dask worker, two jobs per worker (thread) ahead, so
+    that memory holds the trips about once."""
     total = sum(_n_fits(job) for job in jobs)
-    with progress_bar(progress, "fit", " fits", total) as bar:
-        if client is not None:
-            shared = {"edges": trips.edges}
-            load = partial(FitTask.of, trips=trips)
-            done = map_tasks(client, runner.run, jobs, shared, per_thread=2, load=load)
-        else:
-            n_workers = min(n_workers or os.cpu_count() or 1, max(1, len(jobs)))
-            run = partial(_run_job, runner=runner, trips=trips)
-            done = forked_as_completed(run, jobs, n_workers, ahead=2 * n_workers)
+    if not executor.on_cluster:
+        executor = executor.local(min(executor.workers, max(1, len(jobs))))
+    with progress_bar(executor.progress, "fit", " fits", total) as bar:
+        load = partial(FitTask.of, trips=trips)
+        done = executor.as_completed(runner.run, jobs, {"edges": trips.edges}, 2, load)
         for i, results in done:
             yield from results
             bar.update(_n_fits(jobs[i]))
-
-
-def _run_job(job: FitJob, runner: FitRunner, trips: FitProblem) -> list[FitResult]:
-    return runner.run(FitTask.of(job, trips), trips.edges)
 
 
 def _n_fits(job: FitJob) -> int:

@@ -15,8 +15,9 @@ import scipy.sparse as sp
 from ..core.errors import InputError
 from .edge_groups import solve_grouped
 from .problem import EdgeTerms
+from .registry import DEFAULT_SOLVER, SOLVERS
 from .route_factors import carry
-from .solvers import DEFAULT_SOLVER, SOLVERS, solve_absolute, solve_squares
+from .solvers import solve_absolute, solve_squares
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core.cluster import forked_map
+from ..core.executor import Executor
 from ..core.files import write_table, write_table_parts, write_text_atomic
 from ..core.progress import status
 from ..core.weights import weight_file_name, write_weight_file
@@ -89,7 +89,7 @@ def write_outputs(
         tasks.append(partial(plot_overview, cal, out))
     written: dict[str, Path] = {}
     workers = min(cal.config.jobs or os.cpu_count() or 1, len(tasks))
-    for files in forked_map(lambda i: tasks[i](), range(len(tasks)), workers):
+    for files in Executor(workers).map(_run_task, tasks, {}):
         written.update(files)
     cal.summary["timings_s"]["write"] = time.perf_counter() - clock
     cal.summary["timings_s"] = {k: round(v, 3) for k, v in cal.summary["timings_s"].items()}
@@ -97,6 +97,10 @@ def write_outputs(
         out / "summary.json", json.dumps(cal.summary, indent=2) + "\n"
     )
     return written
+
+
+def _run_task(task) -> dict[str, Path]:
+    return task()
 
 
 def _write_method(

@@ -6,11 +6,9 @@
 
 from __future__ import annotations
 
-import os
 import time
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,8 +20,9 @@ import scipy.sparse as sp
 from ..core import placement
 from ..core.accuracy import error_stats
 from ..core.clock import DAY_S, seconds_of_day
-from ..core.cluster import connect
 from ..core.errors import InputError
+from ..core.executor import Executor
+from ..core.log import warn
 from ..core.network import Network, load_network
 from ..core.placement import Placement, place_chunks, rebatched, timed_chunks
 from ..core.progress import progress_bar
@@ -105,8 +104,8 @@ def calibrate(
     config = config.validated()
     net = network if isinstance(network, Network) else load_network(network)
     inputs = TripInputs(trip_files, boundary, columns, zones)
-    with connect(config.cluster) if config.cluster else nullcontext() as client:
-        return _calibrate(net, inputs, config, progress, client)
+    with Executor.open(config.cluster, config.jobs, progress) as executor:
+        return _calibrate(net, inputs, config, executor)
 
 
 @dataclass(frozen=True)
@@ -120,9 +119,9 @@ class TripInputs:
     zones: ZoneMap | ZonePoints | str | Path | None = None
 
 
-def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration:
-    """:func:`calibrate` on a loaded network, with a Dask ``client`` or none."""
-    placed, read = read_and_place(net, inputs, config, progress, client)
+def _calibrate(net, inputs: TripInputs, config, executor: Executor) -> Calibration:
+    """:func:`calibrate` on a loaded network, its tasks on ``executor``."""
+    placed, read = read_and_place(net, inputs, config, executor)
     trips = placed.trips
     clock = time.perf_counter()
     begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
@@ -139,7 +138,7 @@ def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration
         problem, rows_of, folds, config.folds, config.methods, solvers, windows, config.rsm
     )
     runner = FitRunner(config.rsm, config.seed + 1)
-    fits, failures = _collect(jobs, runner, problem, config, progress, client)
+    fits, failures = _collect(jobs, runner, problem, executor)
     read["timings_s"]["fit"] = time.perf_counter() - clock
     factors, observed, methods = _evaluate(
         config.methods, problem, trips, rows_of, folds, fits, failures, begin_s
@@ -183,11 +182,12 @@ def _calibrate(net, inputs: TripInputs, config, progress, client) -> Calibration
 
 
 def read_and_place(
-    net: Network, inputs: TripInputs, config: CalibrationConfig, progress: bool, client: Any
+    net: Network, inputs: TripInputs, config: CalibrationConfig, executor: Executor
 ) -> tuple[Placement, dict]:
     """The trips of the pooled days, cleaned and placed on the network chunk by chunk as they
     are read, with their period's begin (``period_begin_s``); and what reading them counted
-    (rows, drops, layout, zones, day, timings)."""
+    (rows, drops, layout, zones, day, timings); placed on ``executor``."""
+    progress = executor.progress
     layout, _ = trip_layout(inputs.files, inputs.columns)
     zones, zone_map, zones_s = None, inputs.zones, {}
     if isinstance(zone_map, ZonePoints) and (layout.zones or config.zone_times):
@@ -223,15 +223,13 @@ def read_and_place(
             inputs.files, net, inputs.boundary, inputs.columns, config.trip_filter, counts, bar=bar
         )
         batches = rebatched(pooled(chunks), placement.CHUNK_TRIPS)
-        workers = config.jobs or os.cpu_count() or 1
         placed = place_chunks(
-            client,
+            executor,
             net,
             batches,
             counts.dropped,
             config.placement,
             config.trip_filter,
-            workers,
             zones=zones if layout.zones else None,
         )
     if placed is None or placed.trips.empty:
@@ -298,6 +296,11 @@ def _evaluate(
         ]
         if failed:
             summary[method]["failed_fits"] = failed
+        for fail in failed:
+            warn(
+                f"{method} failed on the period beginning {fail['period_begin_s']:.0f} s (fold "
+                f"{fail['fold']}): {fail['error']}; MFM's factor used there"
+            )
     return factors, observed, summary
 
 
@@ -314,14 +317,12 @@ def _collect(
     jobs: list[FitJob],
     runner: FitRunner,
     trips: FitProblem,
-    config: CalibrationConfig,
-    progress: bool,
-    client: Any,
+    executor: Executor,
 ) -> tuple[dict[tuple[str, int, int], Fit], dict[tuple[str, int, int], str]]:
     """Every fit by (method, period, fold), in the jobs' order whatever order they finish in;
     a failed fit falls back to MFM on its trips and its solver's message is kept."""
     done = {}
-    for res in run_jobs(jobs, runner, trips, config.jobs, client, progress):
+    for res in run_jobs(jobs, runner, trips, executor):
         done[(res.method, res.period, res.fold)] = res
     fits, failures = {}, {}
     for job in jobs:

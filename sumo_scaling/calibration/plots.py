@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..core.figures import figure, save_png
+from .registry import REGISTRY
 
 if TYPE_CHECKING:
     from .pipeline import Calibration
@@ -39,7 +40,8 @@ def plot_error_ranges(cal: Calibration, path: Path) -> Path:
                 np.arange(len(ERROR_LABELS)) + (i - (len(methods) - 1) / 2) * width,
                 100 * shares,
                 width,
-                label=m.upper(),
+                label=REGISTRY[m].label,
+                color=REGISTRY[m].colour,
             )
         ax.set_xticks(np.arange(len(ERROR_LABELS)), ERROR_LABELS, rotation=20)
         ax.set_ylabel("trips [%]")
@@ -91,8 +93,8 @@ def plot_period_map(cal: Calibration, method: str, period: int, path: Path) -> P
     panels = [
         ("free-flow speed [km/h]", free_kmh, "viridis", None),
         ("observed edges", obs.astype(float), two, (0, 1)),
-        (f"{method.upper()} factor", x, "magma_r", (1, float(np.percentile(x, 98)))),
-        (f"{method.upper()} speed [km/h]", free_kmh / x, "viridis", None),
+        (f"{REGISTRY[method].label} factor", x, "magma_r", (1, float(np.percentile(x, 98)))),
+        (f"{REGISTRY[method].label} speed [km/h]", free_kmh / x, "viridis", None),
     ]
     fig, axes = figure(1, 4, figsize=(16, 7.5))
     for ax, (title, values, cmap, lim) in zip(axes, panels):
@@ -112,7 +114,7 @@ def plot_period_map(cal: Calibration, method: str, period: int, path: Path) -> P
         else:
             fig.colorbar(lc, ax=ax, shrink=0.6)
     h, m = divmod(int(cal.begin_s[period]) // 60, 60)
-    fig.suptitle(f"{method.upper()}, period beginning {h:02d}:{m:02d}")
+    fig.suptitle(f"{REGISTRY[method].label}, period beginning {h:02d}:{m:02d}")
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     return save_png(fig, path)
 

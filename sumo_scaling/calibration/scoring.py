@@ -18,6 +18,7 @@ import pandas as pd
 
 from ..core.clock import seconds_of_day
 from ..core.errors import InputError
+from ..core.executor import Executor
 from ..core.files import write_table, write_text_atomic
 from ..core.network import Network, load_network
 from ..core.weights import read_weight_file, traveltime_matrix
@@ -84,9 +85,9 @@ def evaluate_weights(
     net = network if isinstance(network, Network) else load_network(network)
     for path in weight_files:
         check_weights_network(path, net)
-    placed, read = read_and_place(
-        net, TripInputs(trip_files, boundary, columns, zones), config, progress, None
-    )
+    inputs = TripInputs(trip_files, boundary, columns, zones)
+    with Executor.open("", config.jobs, progress) as executor:
+        placed, read = read_and_place(net, inputs, config, executor)
     trips, routes = placed.trips, placed.route_matrix
     second, _ = seconds_of_day(trips.pickup_time.to_numpy(), config.pool, read["day"])
     recorded = trips.duration_s.to_numpy(float)

@@ -10,13 +10,6 @@ import scipy.sparse as sp
 
 from .route_factors import route_products
 
-SOLVERS = {
-    "ssm": ("clarabel", "cvxpy", "lsq"),
-    "asm": ("highs", "highs-ds", "highs-ipm", "cvxpy"),
-    "mfm": ("closed-form",),
-    "rsm": ("clarabel",),
-}
-DEFAULT_SOLVER = {"mfm": "closed-form", "ssm": "clarabel", "asm": "highs", "rsm": "clarabel"}
 #: Above this many observations HiGHS's interior point beats its dual simplex (benchmark).
 HIGHS_IPM_ABOVE = 2000
 #: With more observations than this per used edge, ASM's interior point solves the LP's dual

@@ -9,14 +9,12 @@ import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
-from functools import partial
-from typing import Any
 
 import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
-from .cluster import forked_map, map_tasks
+from .executor import Executor
 from .heap import trim_heap
 from .matching import Candidates, EdgeMatcher
 from .network import Network
@@ -335,34 +333,25 @@ def rebatched(chunks: Iterable[pd.DataFrame], size: int) -> Iterator[pd.DataFram
 
 
 def place_chunks(
-    client: Any,
+    executor: Executor,
     net: Network,
     chunks: Iterable[pd.DataFrame],
     dropped: Counter,
     options: PlacementOptions = PlacementOptions(),
     trip_filter: TripFilter = TripFilter(),
-    workers: int = 1,
     zones: ZonePoints | None = None,
 ) -> Placement | None:
     """:func:`place_trips` on each chunk of trips as it comes, one :func:`pickup_pieces` piece
-    at a time: in this process (``client`` None, ``workers`` 1), in ``workers`` local processes,
-    or as tasks of a ``distributed.Client`` (the network sent to each worker once), a few chunks
-    ahead; the pieces joined in the trips' order. The same result however it runs, with only the
-    placed trips held. None when there are no chunks.
+    at a time, on ``executor`` (on a cluster the network is sent to each worker once), a few
+    chunks ahead; the pieces joined in the trips' order. The same result however it runs, with
+    only the placed trips held. None when there are no chunks.
 
     ``timings_s``: ``match`` and ``route`` share the wall time of placing (reading excluded) in
     proportion to the time the pieces spent in each."""
     clock, reading, per_chunk = time.perf_counter(), [0.0], []
     pieces = _pieces(timed_chunks(chunks, reading), per_chunk)
-    if client is not None:
-        shared = {"net": net, "options": options, "trip_filter": trip_filter, "zones": zones}
-        done = dict(map_tasks(client, _place_piece, pieces, shared, per_thread=2 * PIECES))
-        placed = [done.pop(i) for i in range(len(done))]  # in the pieces' order
-    else:
-        place = partial(
-            _place_piece, net=net, options=options, trip_filter=trip_filter, zones=zones
-        )
-        placed = list(forked_map(place, pieces, workers, ahead=2 * PIECES * workers))
+    shared = {"net": net, "options": options, "trip_filter": trip_filter, "zones": zones}
+    placed = list(executor.map(_place_piece, pieces, shared, ahead=2 * PIECES))
     for _, counts in placed:
         dropped.update(counts)
     if not placed:

@@ -6,14 +6,13 @@ import dataclasses
 import json
 import tempfile
 from collections.abc import Sequence
-from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pandas as pd
 import scipy.sparse as sp
 
-from ..core.cluster import connect, map_tasks
+from ..core.executor import Executor
 from ..core.files import write_atomic, write_table, write_text_atomic
 from ..core.network import Network
 from ..core.weights import TravelTimes
@@ -123,13 +122,13 @@ def run_sweep(
     out.mkdir(parents=True, exist_ok=True)
     replays, driving = [], {tt.name: None for tt in traveltimes}
     margin = {tt.name: base.first_margin_s for tt in traveltimes}
-    with ExitStack() as stack:
-        client = stack.enter_context(connect(cluster)) if cluster else None
+    with Executor.open(cluster, 1, progress) as executor:  # locally: runs in this process
         inputs = SweepInputs(network, requests, route_matrix)
-        if client is not None:
+        if executor.on_cluster:
             inputs = replace(inputs, network_file=Path(network.path).read_bytes())
         if tune_speeds:
-            tuned = _each(client, _tune, list(traveltimes), {"base": base, "inputs": inputs})
+            shared = {"base": base, "inputs": inputs}
+            tuned = executor.map(_tune, list(traveltimes), shared)
             for tt, (drive, report) in zip(traveltimes, tuned):
                 driving[tt.name], margin[tt.name] = drive, replay_margin_s(report)
                 replays.append(report)
@@ -142,7 +141,7 @@ def run_sweep(
             for tt in traveltimes
             for fleet in fleets
         ]
-        if client is None:
+        if not executor.on_cluster:
             kpis = [
                 simulate(
                     network,
@@ -159,7 +158,7 @@ def run_sweep(
         else:
             kpis = []
             for run, (k, files) in zip(
-                runs, _each(client, _simulate_files, runs, {"inputs": inputs})
+                runs, executor.map(_simulate_files, runs, {"inputs": inputs})
             ):
                 for name, data in files.items():
                     write_atomic(
@@ -173,14 +172,6 @@ def run_sweep(
         write_text_atomic(out / "replay.json", json.dumps(replays, indent=2) + "\n")
     plot_fleet_sweep(table, out / "fleet_sweep.png")
     return table
-
-
-def _each(client, fn, items: list, shared: dict) -> list:
-    """``fn(item, **shared)`` for every item, in order: here, or as tasks on ``client``."""
-    if client is None:
-        return [fn(item, **shared) for item in items]
-    done = dict(map_tasks(client, fn, items, shared))
-    return [done[i] for i in range(len(items))]
 
 
 def _row(run: SweepRun, k: dict) -> dict:

@@ -1,0 +1,38 @@
+"""One logger for the tool's warnings (``sumo_scaling``), and Python warnings routed into it, so
+that a log reads as whole lines ``sumo-scaling: warning: …``."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import warnings
+
+LOGGER = logging.getLogger("sumo_scaling")
+
+
+def warn(message: str) -> None:
+    """A warning for the user: a line on stderr under the command line, a log record in a
+    notebook."""
+    LOGGER.warning(message)
+
+
+class _Line(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"sumo-scaling: {record.levelname.lower()}: {record.getMessage()}"
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    LOGGER.warning(f"{message} ({category.__name__} in {filename}:{lineno})")
+
+
+def log_to_stderr() -> None:
+    """The command line's logging: warnings as one line each on stderr, Python's warnings of
+    the libraries included."""
+    if not any(getattr(h, "_sumo_scaling", False) for h in LOGGER.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_Line())
+        handler._sumo_scaling = True  # type: ignore[attr-defined]
+        LOGGER.addHandler(handler)
+        LOGGER.propagate = False
+    LOGGER.setLevel(logging.WARNING)
+    warnings.showwarning = _show_warning
