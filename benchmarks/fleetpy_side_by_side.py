@@ -38,10 +38,10 @@ from sumo_scaling.calibration.pipeline import calibrate  # noqa: E402
 from sumo_scaling.core.clock import DAY_S  # noqa: E402
 from sumo_scaling.core.network import build_network, load_network  # noqa: E402
 from sumo_scaling.core.weights import TravelTimes, weight_file_name  # noqa: E402
+from sumo_scaling.fleet.config import SimulationConfig  # noqa: E402
 from sumo_scaling.fleet.demand import resample_trips, write_trips_csv  # noqa: E402
 from sumo_scaling.fleet.fleetpy import install_into, write_fleetpy  # noqa: E402
 from sumo_scaling.fleet.requests import build_requests  # noqa: E402
-from sumo_scaling.fleet.simulation import SimulationConfig  # noqa: E402
 from sumo_scaling.fleet.sweep import run_sweep  # noqa: E402
 
 NET_DIR = ROOT / "nets" / "manhattan"

@@ -570,7 +570,7 @@ def bench_workload(
 
 def bench_replay(tmp: Path, methods=("asm", "ssm", "rsm"), modes=("meso", "micro")) -> list:
     """``sumo-config`` on the June burst's calibration, per method and SUMO mode."""
-    from sumo_scaling.fleet.simulation import SimulationConfig
+    from sumo_scaling.fleet.config import SimulationConfig
     from sumo_scaling.fleet.sumocfg import write_calibrated_config
 
     cal = tmp / "june-calibration"
@@ -623,8 +623,8 @@ def bench_replay(tmp: Path, methods=("asm", "ssm", "rsm"), modes=("meso", "micro
 def bench_replay_held_out(tmp: Path, method: str = "asm", modes=("meso", "micro")) -> list:
     """Speeds tuned on a random half of the June burst's trips, the written config driven by
     plain ``sumo`` on the other half (trips the tuning never saw)."""
+    from sumo_scaling.fleet.config import SimulationConfig
     from sumo_scaling.fleet.replay import replay, replay_table
-    from sumo_scaling.fleet.simulation import SimulationConfig
     from sumo_scaling.fleet.sumocfg import calibration_inputs, check_config, write_config_files
     from sumo_scaling.fleet.tuning import tune_window
 
@@ -696,8 +696,9 @@ def bench_fleet(
 ) -> list[dict]:
     from sumo_scaling.core.clock import parse_clock
     from sumo_scaling.core.weights import TravelTimes
+    from sumo_scaling.fleet.config import SimulationConfig
     from sumo_scaling.fleet.requests import build_requests
-    from sumo_scaling.fleet.simulation import SimulationConfig, simulate
+    from sumo_scaling.fleet.simulation import simulate
 
     times = TravelTimes.from_weight_file(weights, net) if weights else None
 

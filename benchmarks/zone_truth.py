@@ -78,7 +78,7 @@ def run_scenario(
     name: str, placements: list[str], methods: tuple[str, ...], seed: int, tmp: Path
 ) -> dict:
     sc = load_scenario(SCENARIOS[name])
-    config = replace(sc.config, methods=methods, folds=0, seed=seed)
+    config = replace(sc.calibration, methods=methods, folds=0, seed=seed)
     raw = pd.read_csv(sc.trip_files[0], dtype=str)
     halves = {"even": raw.iloc[0::2], "odd": raw.iloc[1::2]}
     files = {}

@@ -33,7 +33,7 @@ from .fleet.config import OperatorParams, SimulationConfig
 from .fleet.fleetpy import export_fleetpy, write_fleetpy
 from .fleet.requests import build_requests
 from .fleet.simulation import simulate
-from .run import run_calibration, run_fleet, run_scenario
+from .run import run_calibration, run_evaluation, run_fleet, run_scenario
 from .scenario import Scenario, load_scenario, save_scenario
 
 __version__ = "0.1.0"
@@ -63,6 +63,7 @@ __all__ = [
     "load_zone_map",
     "read_trips",
     "run_calibration",
+    "run_evaluation",
     "run_fleet",
     "run_scenario",
     "save_scenario",

@@ -171,23 +171,11 @@ def _cmd_run(args: argparse.Namespace) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:
-    from .calibration.scoring import evaluate_weights, write_evaluation
+    from .run import run_evaluation
     from .scenario import scenario_from_values
 
     sc = scenario_from_values(values_from_args(args, args.options), fleet=False)
-    config = replace(sc.calibration, pool=args.pool)
-    evaluation = evaluate_weights(
-        sc.network_file(not args.quiet),
-        args.weights,
-        sc.trip_files,
-        config,
-        boundary=sc.boundary,
-        columns=dict(sc.trips.columns),
-        zones=sc.zone_map(),
-        progress=not args.quiet,
-    )
-    write_evaluation(evaluation, sc.out_dir)
-    s = evaluation.summary
+    s = run_evaluation(sc, args.weights, args.pool, progress=not args.quiet).summary
     print(f"trips read {s['n_trips_read']}, used {s['n_trips_used']} ({s['layout']['name']})")
     print(f"{'weights':40} {'n':>7} {'p50 [min]':>10} {'p95 [min]':>10} {'mean [min]':>11} RMSLE")
     for name, r in s["weights"].items():
@@ -290,6 +278,8 @@ def _save_config(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .scenario import FleetSpec
+
     parser = argparse.ArgumentParser(
         prog="sumo-scaling",
         description="Calibrate SUMO edge travel times per period from recorded taxi trips, "
@@ -413,7 +403,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also the calibration's trips as FleetPy requests, a taxi type and a scenario",
     )
-    p.add_argument("--fleets", default="100", help="fleet sizes of the scenario, N,N,...")
+    p.add_argument(
+        "--fleets",
+        default=",".join(map(str, FleetSpec().fleets)),
+        help="fleet sizes of the scenario, N,N,... (default: %(default)s)",
+    )
     p.add_argument("--net", help="network file (default: the calibration's, from summary.json)")
     p.add_argument(
         "--network-type",

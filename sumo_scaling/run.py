@@ -37,6 +37,26 @@ def run_calibration(sc: Scenario, progress: bool = False) -> CalibrationResult:
     return CalibrationResult(sc.out_dir, cal.summary, written, cal)
 
 
+def run_evaluation(sc: Scenario, weight_files, pool: str = "all", progress: bool = False):
+    """Score ``weight_files`` on the scenario's trips, placed by its settings, each interval on
+    the clock ``pool`` says; writes ``evaluation.json`` and ``predictions.parquet`` into its
+    output directory and returns the :class:`~sumo_scaling.calibration.scoring.Evaluation`."""
+    from .calibration.scoring import evaluate_weights, write_evaluation
+
+    evaluation = evaluate_weights(
+        sc.network_file(progress),
+        weight_files,
+        sc.trip_files,
+        replace(sc.calibration, pool=pool),
+        boundary=sc.boundary,
+        columns=dict(sc.trips.columns),
+        zones=sc.zone_map(),
+        progress=progress,
+    )
+    write_evaluation(evaluation, sc.out_dir)
+    return evaluation
+
+
 def fleet_requests(sc: Scenario, network: Network, begin_s: float | None, end_s: float | None):
     """The fleet's requests: the scenario's trips cleaned by its ``[filter]`` and placed by its
     ``[calibration]`` placement settings, as its calibration places them (None: no bound)."""

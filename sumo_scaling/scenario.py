@@ -161,10 +161,6 @@ class Scenario:
     def boundary(self) -> Path | None:
         return Path(self.network.boundary) if self.network.boundary else None
 
-    @property
-    def config(self) -> CalibrationConfig:
-        return self.calibration
-
     def zone_map(self) -> ZoneMap | None:
         """The trips' zone map (None: TLC's shipped taxi zones, read where needed)."""
         if not self.trips.zones and self.trips.zone_id_property == ID_PROPERTY:

@@ -24,13 +24,37 @@ SUMMARY_KEYS = {
 STAT_KEYS = {"p5_s", "p25_s", "p50_s", "p75_s", "p95_s", "max_s", "exact_share", "n"}
 
 
-def cli(*args, cwd=None):
+def cli_process(*args, cwd=None):
+    """The command line as a user runs it: a new Python process."""
     return subprocess.run(
         [sys.executable, "-m", "sumo_scaling.cli", *map(str, args)],
         capture_output=True,
         text=True,
         cwd=cwd,
     )
+
+
+def cli(*args):
+    """The command line's ``main`` in this process (no interpreter start-up per call), its
+    exit code and output as :func:`cli_process` gives them; an exception that escapes ``main``
+    shows as a traceback on stderr."""
+    import contextlib
+    import io
+    import traceback
+
+    from sumo_scaling.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    argv = [str(a) for a in args]
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(argv)
+        except SystemExit as exc:  # argparse's own errors
+            code = exc.code if isinstance(exc.code, int) else 2
+        except Exception:
+            traceback.print_exc()
+            code = 1
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 
 def _check_outputs(out, methods=("mfm", "ssm", "asm")):
@@ -74,7 +98,7 @@ def test_calibrate_end_to_end_from_osm(root, midtown_trips, tmp_path):
     osm.write_bytes(
         (root / "nets/midtown-manhattan/midtown-manhattan-drive_2025-01-25.osm.gz").read_bytes()
     )
-    proc = cli(
+    proc = cli_process(
         "calibrate",
         "--net",
         osm,
@@ -206,7 +230,7 @@ def test_bad_input_gives_one_line_and_exit_2(midtown_net, midtown_trips, tmp_pat
 
 @pytest.mark.slow
 def test_june_burst_scenario(root, tmp_path):
-    proc = cli(
+    proc = cli_process(
         "run", root / "scenarios/manhattan-2016-06-09.toml", "--out", tmp_path / "june", "-q"
     )
     assert proc.returncode == 0, proc.stderr
@@ -238,7 +262,9 @@ def test_june_burst_scenario(root, tmp_path):
 
 @pytest.mark.slow
 def test_march_typical_weekday_scenario(root, tmp_path):
-    proc = cli("run", root / "scenarios/manhattan-2016-03.toml", "--out", tmp_path / "march", "-q")
+    proc = cli_process(
+        "run", root / "scenarios/manhattan-2016-03.toml", "--out", tmp_path / "march", "-q"
+    )
     assert proc.returncode == 0, proc.stderr
     summary = _check_outputs(tmp_path / "march")
     assert summary["n_trips_read"] == 24422
@@ -365,7 +391,9 @@ def test_error_stands_on_its_own_line_after_progress_bars(midtown_net, tmp_path)
         "tpep_pickup_datetime,tpep_dropoff_datetime,trip_distance,pickup_longitude,"
         "pickup_latitude,dropoff_longitude,dropoff_latitude\n"
     )
-    proc = cli("calibrate", "--net", midtown_net, "--trips", header_only, "--out", tmp_path / "o")
+    proc = cli_process(
+        "calibrate", "--net", midtown_net, "--trips", header_only, "--out", tmp_path / "o"
+    )
     assert proc.returncode == 2
     last = proc.stderr.split("\n")[-2]  # the text ends with a newline
     assert last == f"sumo-scaling: error: {header_only} holds no trip rows", proc.stderr

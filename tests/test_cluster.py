@@ -204,7 +204,7 @@ def test_local_workers_and_the_scenario_key(grid_net, trips_file, tmp_path):
     head = f'[network]\nnet = "{grid_net}"\n[trips]\nfiles = ["{trips_file}"]\n'
     good, bad = tmp_path / "good.toml", tmp_path / "bad.toml"
     good.write_text(head + '[cluster]\naddress = "local:2"\n')
-    assert load_scenario(good).config.cluster == "local:2"
+    assert load_scenario(good).calibration.cluster == "local:2"
     bad.write_text(head + '[cluster]\naddress = "my-laptop"\n')
     message = r"bad\.toml: \[cluster\] address must be tcp://HOST:PORT.*got 'my-laptop'"
     with pytest.raises(InputError, match=message):
@@ -213,8 +213,8 @@ def test_local_workers_and_the_scenario_key(grid_net, trips_file, tmp_path):
 
 def test_a_sweep_on_dask_workers_gives_the_local_bytes(midtown_net, root, tmp_path):
     from sumo_scaling.core.weights import TravelTimes, write_weight_file
+    from sumo_scaling.fleet.config import SimulationConfig
     from sumo_scaling.fleet.requests import build_requests
-    from sumo_scaling.fleet.simulation import SimulationConfig
     from sumo_scaling.fleet.sweep import run_sweep
 
     net = load_network(midtown_net)

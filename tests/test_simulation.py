@@ -13,11 +13,12 @@ from synthetic import geo_grid
 
 from sumo_scaling.core.network import load_network
 from sumo_scaling.core.weights import TravelTimes, write_weight_file
-from sumo_scaling.fleet.operator import FleetController, OperatorParams
+from sumo_scaling.fleet.config import OperatorParams, SimulationConfig
+from sumo_scaling.fleet.operator import FleetController
 from sumo_scaling.fleet.rebalancer import PHANTOM
 from sumo_scaling.fleet.replay import replay, replay_table
 from sumo_scaling.fleet.requests import build_requests
-from sumo_scaling.fleet.simulation import SimulationConfig, simulate
+from sumo_scaling.fleet.simulation import simulate
 
 BEGIN, END = 21 * 3600, 21 * 3600 + 1200
 

@@ -13,8 +13,8 @@ from sumo_scaling.cli import main
 from sumo_scaling.core.errors import InputError
 from sumo_scaling.core.network import load_network
 from sumo_scaling.core.weights import TravelTimes
+from sumo_scaling.fleet.config import SimulationConfig
 from sumo_scaling.fleet.replay import replay
-from sumo_scaling.fleet.simulation import SimulationConfig
 from sumo_scaling.fleet.tuning import TuningOptions, tune_window
 
 BEGIN = 8 * 3600.0
