@@ -17,6 +17,16 @@ from .core.log import log_to_stderr, warn
 from .options import Option, add_flags, values_from_args
 
 EXIT_INPUT = 2
+#: Exit code of a fleet run that SUMO ended before its end (its results are written).
+EXIT_INCOMPLETE = 1
+
+
+class _Incomplete(Exception):
+    """Some fleet run ended early: ``interrupted`` if by Ctrl-C."""
+
+    def __init__(self, interrupted: bool):
+        self.interrupted = interrupted
+
 
 EXAMPLES = """examples:
   sumo-scaling run scenarios/manhattan-2016-03.toml --out results/march
@@ -118,6 +128,8 @@ def _print_fleet(fleet, sc) -> None:
         incomplete = fleet.sweep[~fleet.sweep.complete.astype(bool)]
         for _, row in incomplete.iterrows():
             warn(f"run incomplete: {row.network} with {row.fleet} taxis")
+        if len(incomplete):
+            raise _Incomplete(interrupted=False)
         return
     if fleet.replay is not None:
         print(_replay_line(fleet.replay))
@@ -129,9 +141,10 @@ def _print_fleet(fleet, sc) -> None:
         f"{format_clock(fleet.window_s[0])}-{format_clock(fleet.window_s[1])} simulated in "
         f"{fleet.wall_s:.0f} s ({k['simulated_s'] / max(fleet.wall_s, 1e-9):.0f}x real time)"
     )
+    print(f"results written to {fleet.out_dir}")
     if not k["complete"]:
         warn(f"run incomplete: {k['failure']}")
-    print(f"results written to {fleet.out_dir}")
+        raise _Incomplete(interrupted=k["failure"] == "interrupted")
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:
@@ -445,6 +458,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SumoError as exc:
         _error(str(exc), bars)
         return 1
+    except _Incomplete as exc:
+        return 130 if exc.interrupted else EXIT_INCOMPLETE
     except OSError as exc:
         _error(f"{exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), bars)
         return EXIT_INPUT

@@ -295,6 +295,34 @@ def test_interrupted_run_is_marked_incomplete(setup, tmp_path, monkeypatch):
     assert kpis["simulated_s"] < END - BEGIN
 
 
+def test_a_run_sumo_ends_is_counted_reported_and_exits_non_zero(
+    midtown_net, root, tmp_path, monkeypatch, capsys
+):
+    import libsumo
+
+    from sumo_scaling.cli import EXIT_INCOMPLETE, main
+
+    real_step, calls = libsumo.simulationStep, {"n": 0}
+
+    def step(t=0.0):
+        calls["n"] += 1
+        if calls["n"] == 200:
+            raise libsumo.TraCIException("Person 'p7' is not known")
+        return real_step(t)
+
+    monkeypatch.setattr(libsumo, "simulationStep", step)
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    out = tmp_path / "ended"
+    argv = ["simulate", "--net", str(midtown_net), "--trips", str(trips), "--fleet", "20"]
+    assert main([*argv, "--speed-correction", "1", "--out", str(out), "-q"]) == EXIT_INCOMPLETE
+    kpis = json.loads((out / "kpis.json").read_text())
+    assert kpis["complete"] is False and kpis["failure"].startswith("libsumo: Person 'p7'")
+    assert kpis["libsumo_errors"] >= 1 and kpis["failure"] in kpis["libsumo_error_messages"]
+    assert (out / "requests.parquet").is_file()
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["sumo-scaling: warning: run incomplete: libsumo: Person 'p7' is not known"]
+
+
 def test_config_validation():
     from sumo_scaling.core.errors import InputError
 

@@ -16,6 +16,22 @@ def warn(message: str) -> None:
     LOGGER.warning(message)
 
 
+class _Stderr(logging.StreamHandler):
+    """A handler that writes to whatever ``sys.stderr`` is when a record comes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.setFormatter(_Line())
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 class _Line(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         return f"sumo-scaling: {record.levelname.lower()}: {record.getMessage()}"
@@ -28,11 +44,8 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 def log_to_stderr() -> None:
     """The command line's logging: warnings as one line each on stderr, Python's warnings of
     the libraries included."""
-    if not any(getattr(h, "_sumo_scaling", False) for h in LOGGER.handlers):
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(_Line())
-        handler._sumo_scaling = True  # type: ignore[attr-defined]
-        LOGGER.addHandler(handler)
+    if not any(isinstance(h, _Stderr) for h in LOGGER.handlers):
+        LOGGER.addHandler(_Stderr())
         LOGGER.propagate = False
     LOGGER.setLevel(logging.WARNING)
     warnings.showwarning = _show_warning

@@ -111,6 +111,7 @@ def simulate(
         )
     except (libsumo.TraCIException, libsumo.FatalTraCIError) as exc:
         outcome = {"complete": False, "failure": f"libsumo: {exc}"}
+        errors.add(outcome["failure"])  # the error that ended the run counts too
         sim_end = libsumo.simulation.getTime()
     except BaseException:
         libsumo.close()
