@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -80,8 +81,6 @@ def options_of(groups: Iterable[Group]) -> list[Option]:
 
 # -- values -------------------------------------------------------------------------------------
 
-_WORDS = {"floats": float, "ints": int}
-
 
 def _number(text: str, kind: str) -> float | int:
     value = float(text)
@@ -145,6 +144,8 @@ def from_toml(option: Option, value: Any) -> Any:
         return tuple(value) if isinstance(value, list) else (value,)
     if kind == "optional float" and isinstance(value, str) and value.lower() == "none":
         return None
+    if kind == "str" and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return str(value)  # such as speed_correction = 1.2, "auto" or a factor
     if (
         kind in ("float", "optional float")
         and isinstance(value, int)
@@ -165,8 +166,10 @@ def to_toml(value: Any) -> str:
     if isinstance(value, int):
         return str(value)
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return json.dumps(value, ensure_ascii=False)  # its escapes are TOML's too
     if isinstance(value, Mapping):
+        if not value:
+            return "{}"
         return "{ " + ", ".join(f"{k} = {to_toml(v)}" for k, v in value.items()) + " }"
     return "[" + ", ".join(to_toml(v) for v in value) + "]"
 
