@@ -338,7 +338,13 @@ def test_bad_rsm_parameters(midtown_net, midtown_trips, tmp_path):
 
 def test_bad_simulate_options(midtown_net, midtown_trips, tmp_path):
     base = ["simulate", "--net", midtown_net, "--trips", midtown_trips, "--out", tmp_path / "s"]
+    other = tmp_path / "other_network.xml"
+    other.write_text(
+        '<meandata><interval id="x" begin="0" end="1800"><edge id="elsewhere" traveltime="9"/>'
+        "</interval></meandata>\n"
+    )
     cases = (
+        (["--fleet", "5", "--weights", other], ("other_network.xml", "another network")),
         (["--fleet", "0"], ("fleet",)),
         (["--fleet", "5", "--begin", "25:99"], ("--begin", "HH:MM")),
         (["--fleet", "5", "--begin", "10:00", "--end", "09:00"], ("begin", "end")),

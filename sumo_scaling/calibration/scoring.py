@@ -17,11 +17,10 @@ import numpy as np
 import pandas as pd
 
 from ..core.clock import seconds_of_day
-from ..core.errors import InputError
 from ..core.executor import Executor
 from ..core.files import write_table, write_text_atomic
 from ..core.network import Network, load_network
-from ..core.weights import read_weight_file, traveltime_matrix
+from ..core.weights import traveltime_matrix
 from ..core.zones import ZoneMap
 from .config import CalibrationConfig
 from .pipeline import TripInputs, read_and_place
@@ -52,19 +51,6 @@ def score(predicted_s: np.ndarray, recorded_s: np.ndarray) -> dict:
     }
 
 
-def check_weights_network(path: str | Path, network: Network) -> None:
-    """Raise InputError where a weight file lists edges the network does not have (a file of
-    another network)."""
-    _, _, intervals = read_weight_file(path)
-    listed = set().union(*(set(i) for i in intervals))
-    unknown = sorted(listed - set(network.edge_id.tolist()))
-    if unknown:
-        raise InputError(
-            f"{path}: {len(unknown)} of its {len(listed)} edges are not in the network "
-            f"{network.path} (such as {unknown[0]!r}): a weight file of another network?"
-        )
-
-
 def evaluate_weights(
     network: Network | str | Path,
     weight_files: Sequence[str | Path],
@@ -84,7 +70,7 @@ def evaluate_weights(
     config = replace(config.validated(), folds=0)
     net = network if isinstance(network, Network) else load_network(network)
     for path in weight_files:
-        check_weights_network(path, net)
+        traveltime_matrix(path, net)  # a file of another network is refused before any work
     inputs = TripInputs(trip_files, boundary, columns, zones)
     with Executor.open("", config.jobs, progress) as executor:
         placed, read = read_and_place(net, inputs, config, executor)

@@ -93,11 +93,19 @@ def traveltime_matrix(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A weight file's intervals on a network: begins, ends and (intervals x edges) seconds.
 
-    Edges the file does not list keep their free-flow time.
+    Edges the file does not list keep their free-flow time; a file that lists edges the network
+    does not have (one of another network) is refused.
     """
     begins, ends, times = read_weight_file(path)
     tt = np.tile(network.free_flow_time_s, (len(begins), 1))
     index = {e: i for i, e in enumerate(network.edge_id)}
+    listed = set().union(*(set(i) for i in times))
+    unknown = sorted(e for e in listed - set(index) if not e.startswith(":"))
+    if unknown:
+        raise InputError(
+            f"{path}: {len(unknown)} of its {len(listed)} edges are not in the network "
+            f"{network.path} (such as {unknown[0]!r}): a weight file of another network?"
+        )
     for row, interval in zip(tt, times):
         known = [(index[e], v) for e, v in interval.items() if e in index]
         if known:
