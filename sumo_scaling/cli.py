@@ -56,7 +56,7 @@ def _request_placement(o: Option) -> bool:
 
 
 def _simulate_setting(o: Option) -> bool:
-    return _request_placement(o) or o.dest == "output.dir"
+    return _request_placement(o) or o.dest in ("output.dir", "calibration.cluster")
 
 
 def _evaluate_setting(o: Option) -> bool:
@@ -342,14 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_settings(
         p,
-        _options(
-            roots=("network", "trips"),
-            extra=lambda o: (
-                _request_placement(o)
-                and o.dest != "calibration.pool"
-                or o.dest in ("calibration.seed", "output.dir")
-            ),
-        ),
+        _options(**EVALUATE),
         REQUIRED,
     )
     _quiet(p)
@@ -363,9 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_settings(
         p,
-        _options(
-            **{**SIMULATE, "extra": lambda o: _request_placement(o) or o.dest == "output.dir"}
-        ),
+        _options(**SIMULATE),
         REQUIRED | {"fleet.fleets"},
     )
     _save_config(p)

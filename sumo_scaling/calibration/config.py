@@ -49,8 +49,9 @@ class CalibrationConfig:
     )
     cluster: str = setting(
         "",
-        "a Dask cluster to place and fit on: tcp://HOST:PORT of a running scheduler, or "
-        "local:N worker processes (needs the cluster extra; empty: local processes, jobs)",
+        "a Dask cluster to run on (placing, fitting, the fleet's runs): tcp://HOST:PORT of a "
+        "running scheduler, or local:N worker processes (needs the cluster extra; empty: local "
+        "processes, jobs)",
         key="cluster.address",
     )
     zone_times: bool = setting(
