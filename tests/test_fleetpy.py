@@ -109,7 +109,7 @@ def test_export_is_atomic_and_refuses_a_foreign_folder(calibration, tmp_path):
     (foreign / "notes.txt").write_text("mine")
     for bad, message in (
         (["--out", foreign], "already holds"),
-        (["--method", "asm"], "no weight file of method 'asm'"),
+        (["--method", "asm"], "no method 'asm' was calibrated there (it has mfm, ssm)"),
         (["--calibration", tmp_path], "not a calibration directory"),
         (["--method", "xyz"], "invalid choice"),
         (["--fleets", "0,5"], "--fleets expects positive whole numbers"),

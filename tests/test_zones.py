@@ -452,7 +452,8 @@ def test_shipped_green_2024_month_calibrates_on_manhattan(manhattan_net, tmp_pat
     from sumo_scaling.scenario import load_scenario
 
     sc = load_scenario(DATA.parent / "manhattan-2024-01-green.toml")
-    assert len(sc.zone_map()) == 263
+    assert sc.zone_map() is None and sc.trips.zone_id_property == "LocationID"  # TLC's map
+    assert len(load_zone_map(TLC_ZONES, sc.trips.zone_id_property)) == 263
     out = tmp_path / "green"
     argv = ["calibrate", "--net", str(manhattan_net), "--trips", str(sc.trip_files[0])]
     argv += ["--methods", "mfm", "--folds", "0", "--pool", "weekdays", "--out", str(out), "-q"]
