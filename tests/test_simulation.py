@@ -276,6 +276,61 @@ def test_bad_fleet_is_one_line_error(midtown_net, root, tmp_path, capsys):
     assert code == 2 and len(err) == 1 and "fleet" in err[0]
 
 
+def test_a_customer_sumo_removes_with_its_taxi_is_never_read_again(grid_net, tmp_path):
+    """SUMO removes a taxi (at a jam teleport beyond its route's end) with its customer but
+    keeps the customer's reservation among the assigned ones, whose persons libsumo then reads
+    freed: ``std::bad_alloc`` in a busy run. The fleet asks SUMO for open reservations only, and
+    tells a taxi's open persons by the persons SUMO still has."""
+    import libsumo
+
+    from sumo_scaling.fleet.sumo import ErrorLog, SumoTaxis
+
+    net = load_network(grid_net)
+    vtypes = tmp_path / "taxi.add.xml"
+    vtypes.write_text(
+        '<additional><vType id="taxi" vClass="passenger" personCapacity="1">'
+        '<param key="has.taxi.device" value="true"/></vType></additional>'
+    )
+    libsumo.start(
+        [
+            "sumo",
+            "-n",
+            str(grid_net),
+            "-a",
+            str(vtypes),
+            "--no-step-log",
+            "--no-warnings",
+            "--device.taxi.dispatch-algorithm",
+            "traci",
+        ]  # fmt: skip
+    )
+    try:
+        sumo = SumoTaxis(net, ErrorLog())
+        edges = net.edge_id[np.flatnonzero(net.length_m > 150)]
+        libsumo.route.add("r", [edges[0]])
+        libsumo.vehicle.add("taxi", "r", typeID="taxi", depart="now", line="taxi")
+        libsumo.simulationStep(1)
+        assert sumo.add_rider("p0", int(net.index([edges[0]])[0]), 120.0, 1.0, 20, 50.0)
+        libsumo.simulationStep(2)
+        assert set(sumo.reservations()) == {"p0"}
+        assert sumo.dispatch("taxi", "p0", "dispatch p0")
+        t = 2.0
+        while not sumo.riding("p0") and t < 300:
+            t += 1.0
+            libsumo.simulationStep(t)
+        assert sumo.riding("p0") and sumo.reservations() == {}  # assigned: not open
+        libsumo.vehicle.remove("taxi")  # as SUMO removes a taxi teleported past its route
+        libsumo.simulationStep(t + 1.0)
+        assert "p0" not in sumo.persons()
+        for k in range(20):  # new persons, whose memory may reuse the removed one's
+            sumo.add_rider(f"q{k}", int(net.index([edges[k % 5]])[0]), 10.0, t + 1.0, 20, 50.0)
+        libsumo.simulationStep(t + 2.0)
+        assert set(sumo.reservations()) == {f"q{k}" for k in range(20)}
+        assert sumo.persons() == {f"q{k}" for k in range(20)}
+    finally:
+        libsumo.close()
+
+
 def test_interrupted_run_is_marked_incomplete(setup, tmp_path, monkeypatch):
     import libsumo
 

@@ -36,16 +36,18 @@ class Dispatcher:
         self.lateness = PickupLateness(config.operator.pickup_quantile, config.first_margin_s)
 
     def refresh(self, now: float) -> dict[str, int]:
-        """Sync open reservations and idle taxis with SUMO; returns state per open person."""
+        """Sync open reservations, taxis' open persons and idle taxis with SUMO; returns the
+        state of each person with an open reservation."""
         import libsumo
 
         fleet = self.fleet
         state = self.sumo.reservations()
         alive = set(libsumo.vehicle.getTaxiFleet(-1))
         fleet.gone |= np.array([v not in alive for v in fleet.ids])
+        persons = self.sumo.persons()  # open, assigned or riding; not delivered or removed
         for i, q in enumerate(fleet.queue):
             if q:
-                fleet.queue[i] = [p for p in q if p in state]
+                fleet.queue[i] = [p for p in q if p in persons]
         for vid in libsumo.vehicle.getTaxiFleet(0):
             i = fleet.row[vid]
             if i in fleet.deferred:

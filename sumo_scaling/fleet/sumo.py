@@ -19,6 +19,10 @@ if TYPE_CHECKING:
     from .config import SimulationConfig
 
 
+#: SUMO's reservation states new (1) and retrieved (2): not yet assigned to a taxi.
+OPEN_RESERVATIONS = 1 | 2
+
+
 def _vtype_file(path: Path, config: SimulationConfig) -> Path:
     sigma = f'sigma="{config.driver_sigma:g}"'
     path.write_text(
@@ -253,15 +257,29 @@ class SumoTaxis:
         return True
 
     def reservations(self) -> dict[str, int]:
-        """SUMO's state of every open reservation's person (1 new, 2 retrieved, ...)."""
+        """SUMO's state of every open reservation's person (1 new, 2 retrieved).
+
+        Only open reservations are asked for. SUMO keeps an assigned reservation whose person it
+        removed itself (a taxi removed at a jam teleport beyond its route's end takes its
+        customer along, SUMO #16268), and reading that person ends libsumo with
+        ``std::bad_alloc``; SUMO checks the state filter before it reads a reservation's
+        persons.
+        """
         import libsumo
 
         state = {}
-        for r in libsumo.person.getTaxiReservations(0):
+        for r in libsumo.person.getTaxiReservations(OPEN_RESERVATIONS):
             for p in r.persons:
                 self.reservation[p] = r.id
                 state[p] = r.state
         return state
+
+    @staticmethod
+    def persons() -> set[str]:
+        """The persons in SUMO now (waiting or riding)."""
+        import libsumo
+
+        return set(libsumo.person.getIDList())
 
     def dispatch(self, vid: str, pid: str, what: str) -> bool:
         """Send taxi ``vid`` to pick up and drop off ``pid``; False (logged) if SUMO refuses."""
