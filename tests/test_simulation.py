@@ -331,6 +331,20 @@ def test_a_customer_sumo_removes_with_its_taxi_is_never_read_again(grid_net, tmp
         libsumo.close()
 
 
+def test_a_request_a_hair_before_a_batch_waits_for_the_next_one(setup, tmp_path):
+    """A request time a float's rounding below a batch's (such as 08:59:59.9999999) departs in
+    SUMO's next step, after that batch: it goes to the next batch instead of being lost."""
+    net, requests, routes = setup
+    config = SimulationConfig(fleet=25, begin_s=BEGIN, end_s=END)
+    base = simulate(net, requests, routes, config, None, tmp_path / "base").requests
+    k = int(np.flatnonzero(base.status.to_numpy() != "unroutable")[0])
+    early = requests.copy()
+    early.iloc[: k + 1, early.columns.get_loc("request_time_s")] = BEGIN + 60 - 1e-9
+    res = simulate(net, early, routes, config, None, tmp_path / "hair")
+    assert res.kpis["lost_in_sumo"] == 0
+    assert res.requests.status.iat[k] in ("served", "rejected", "late", "on_board_at_end")
+
+
 def test_interrupted_run_is_marked_incomplete(setup, tmp_path, monkeypatch):
     import libsumo
 

@@ -86,9 +86,14 @@ class Dispatcher:
         drive_s = self.ctl.route_times_s(routes, np.array(pos), np.array(end))
         fleet.free_s[taxis] = now + drive_s + np.array(stops)
 
-    def batch(self, now: float, new: list[int]) -> None:
-        """Assign the batch's waiting requests ``new`` (ledger rows); the rest are rejected."""
+    def batch(self, now: float, new: list[int]) -> list[int]:
+        """Assign the batch's waiting requests ``new`` (ledger rows); the rest are rejected.
+        Returns the rows SUMO has not yet made a reservation of, as their person departs in the
+        next step (a request time within a millisecond of ``now``): they go to the next batch."""
         ledger, fleet, req = self.ledger, self.fleet, self.ledger.req
+        departs = np.round(req.request_time_s.to_numpy()[new], 3) >= now
+        later = [i for i, d in zip(new, departs) if d]
+        new = [i for i, d in zip(new, departs) if not d]
         state = self.refresh(now)
         waiting = [i for i in new if state.get(ledger.pid(i), 0) in (1, 2)]
         for i in new:
@@ -136,6 +141,7 @@ class Dispatcher:
             if i not in assigned:
                 ledger.status[i] = RequestState.REJECTED
                 self.sumo.remove_person(ledger.pid(i))
+        return later
 
     def watch_pickups(self, now: float) -> None:
         """Record how late against plan each dispatched pickup comes (one earlier than a

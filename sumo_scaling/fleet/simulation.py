@@ -189,8 +189,8 @@ def _drive(network, config, traveltimes, driving, ctl, sumo, dispatcher, rebalan
         if rebalancer.active:
             rebalancer.track()
         if t >= next_batch:
-            dispatcher.batch(t, new)
-            new = dispatcher.ledger.release(t + batch_s, sumo, ctl.served_edge, config.meso)
+            later = dispatcher.batch(t, new)
+            new = later + dispatcher.ledger.release(t + batch_s, sumo, ctl.served_edge, config.meso)
             next_batch += batch_s
         dispatcher.dispatch_deferred()
         if t >= next_rebalance:
