@@ -120,7 +120,7 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"outputs in {out}")
 
 
-def _print_fleet(fleet, sc) -> None:
+def _print_fleet(fleet) -> None:
     if fleet.sweep is not None:
         cols = ["network", "fleet", "served_share", "profit_usd", "wait_median_s"]
         print(fleet.sweep[cols].to_string(index=False))
@@ -161,11 +161,11 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     from .run import run_fleet
 
     sc = _scenario(args, fleet=True)
-    _print_fleet(run_fleet(sc, progress=not args.quiet), sc)
+    _print_fleet(run_fleet(sc, progress=not args.quiet))
 
 
 def _cmd_run(args: argparse.Namespace) -> None:
-    from .run import run_calibration, run_fleet
+    from .run import run_scenario
     from .scenario import load_scenario, validated
 
     sc = load_scenario(args.scenario)
@@ -175,12 +175,11 @@ def _cmd_run(args: argparse.Namespace) -> None:
         sc = replace(sc, output=replace(sc.output, plots=False))
     if args.cluster:
         sc = validated(replace(sc, calibration=replace(sc.calibration, cluster=args.cluster)))
-    cal = run_calibration(sc, progress=not args.quiet) if sc.calibrates else None
+    cal, fleet = run_scenario(sc, progress=not args.quiet, simulate=not args.no_simulate)
     if cal is not None:
         _print_summary(cal.summary, sc.out_dir)
-    if sc.fleet is not None and not args.no_simulate:
-        network = cal.calibration.network if cal is not None else None
-        _print_fleet(run_fleet(sc, progress=not args.quiet, network=network), sc)
+    if fleet is not None:
+        _print_fleet(fleet)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .calibration.registry import METHODS
 from .core.files import write_text_atomic
 from .core.network import Network, load_network
 from .core.results import CalibrationResult, FleetResult
@@ -93,14 +94,13 @@ def run_fleet(sc: Scenario, progress: bool = False, network: Network | None = No
     ``replay.json`` of its speed tuning; otherwise every run gets a directory of its own beside
     ``sweep.csv`` (:func:`sumo_scaling.fleet.sweep.run_sweep`).
     """
-    from .fleet.requests import request_span
     from .fleet.sweep import run_sweep
 
     net = network if network is not None else load_network(sc.network_file(progress))
     networks = [_traveltimes(name, net, sc.out_dir) for name in sc.networks()]
     begin, end = sc.window_s()
     requests, routes, _ = fleet_requests(sc, net, begin, end)
-    config = _fleet_config(sc, requests, begin, end, request_span)
+    config = _fleet_config(sc, requests, begin, end)
     out = fleet_out_dir(sc)
     correction = sc.speed_correction()
     if len(networks) * len(sc.fleet.fleets) == 1 and not sc.calibrates:
@@ -120,7 +120,9 @@ def run_fleet(sc: Scenario, progress: bool = False, network: Network | None = No
     return FleetResult(out, sweep=table)
 
 
-def _fleet_config(sc: Scenario, requests, begin, end, request_span) -> SimulationConfig:
+def _fleet_config(sc: Scenario, requests, begin, end) -> SimulationConfig:
+    from .fleet.requests import request_span
+
     first, last = request_span(requests, sc.simulation.drain_s)
     return replace(
         sc.simulation,
@@ -133,11 +135,14 @@ def _fleet_config(sc: Scenario, requests, begin, end, request_span) -> Simulatio
 
 
 def _traveltimes(name: str, net: Network, calibration_dir: Path) -> TravelTimes:
+    """A network of ``[simulate] networks``: free flow, a calibrated method's weight file in
+    ``calibration_dir``, or a weight file (as :func:`sumo_scaling.scenario.validated` reads
+    the names)."""
     if name == "free":
         return TravelTimes.free_flow(net)
-    if Path(name).suffix or "/" in name:
-        return TravelTimes.from_weight_file(name, net)
-    return TravelTimes.from_weight_file(calibration_dir / weight_file_name(name), net, name)
+    if name in METHODS:
+        return TravelTimes.from_weight_file(calibration_dir / weight_file_name(name), net, name)
+    return TravelTimes.from_weight_file(name, net)
 
 
 def _single_run(net, requests, routes, config, traveltimes, out, correction, progress):
