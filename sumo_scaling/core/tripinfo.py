@@ -1,8 +1,9 @@
-"""SUMO's tripinfo and statistics outputs, streamed with sumolib."""
+"""SUMO's tripinfo and statistics outputs, streamed."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from xml.etree import ElementTree
 
 import pandas as pd
 from sumolib import xml as sumoxml
@@ -37,33 +38,38 @@ def read_tripinfo(path: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     occupied distance) and person rides of a ``--tripinfo-output`` file; unfinished ones have
     negative times."""
     vehicles, rides = [], []
-    for el in sumoxml.parse(str(path), ["tripinfo", "personinfo"]):
-        if el.name == "tripinfo":
-            taxi = el.taxi[0] if el.hasChild("taxi") else None
+    for _, el in ElementTree.iterparse(str(path)):
+        if el.tag == "tripinfo":
+            a, taxi = el.attrib, el.find("taxi")
+            t = taxi.attrib if taxi is not None else {"customers": 0, "occupiedDistance": 0.0}
             vehicles.append(
                 (
-                    el.id,
-                    float(el.arrival),
-                    float(el.duration),
-                    float(el.waitingTime),
-                    float(el.routeLength),
-                    int(taxi.customers) if taxi is not None else 0,
-                    float(taxi.occupiedDistance) if taxi is not None else 0.0,
+                    a["id"],
+                    float(a["arrival"]),
+                    float(a["duration"]),
+                    float(a["waitingTime"]),
+                    float(a["routeLength"]),
+                    int(t["customers"]),
+                    float(t["occupiedDistance"]),
                 )
             )
-        elif el.hasChild("ride"):
-            ride = el.ride[0]
-            rides.append(
-                (
-                    el.id,
-                    float(el.depart),
-                    ride.vehicle,
-                    float(ride.waitingTime),
-                    float(ride.depart),
-                    float(ride.arrival),
-                    float(ride.routeLength),
+            el.clear()
+        elif el.tag == "personinfo":
+            ride = el.find("ride")
+            if ride is not None:
+                r = ride.attrib
+                rides.append(
+                    (
+                        el.attrib["id"],
+                        float(el.attrib["depart"]),
+                        r["vehicle"],
+                        float(r["waitingTime"]),
+                        float(r["depart"]),
+                        float(r["arrival"]),
+                        float(r["routeLength"]),
+                    )
                 )
-            )
+            el.clear()
     return (
         pd.DataFrame(vehicles, columns=list(VEHICLE_COLUMNS)),
         pd.DataFrame(rides, columns=list(RIDE_COLUMNS)),

@@ -90,8 +90,9 @@ class Dispatcher:
         """Assign the batch's waiting requests ``new`` (ledger rows); the rest are rejected.
         Returns the rows SUMO has not yet made a reservation of, as their person departs in the
         next step (a request time within a millisecond of ``now``): they go to the next batch."""
-        ledger, fleet, req = self.ledger, self.fleet, self.ledger.req
-        departs = np.round(req.request_time_s.to_numpy()[new], 3) >= now
+        ledger, fleet = self.ledger, self.fleet
+        request_s = ledger.request_time_s
+        departs = np.round(request_s[new], 3) >= now
         later = [i for i, d in zip(new, departs) if d]
         new = [i for i, d in zip(new, departs) if not d]
         state = self.refresh(now)
@@ -105,13 +106,11 @@ class Dispatcher:
         if waiting and len(avail):
             rows = np.array(waiting)
             max_wait_s = self.cfg.operator.max_wait_s
-            budget = (
-                req.request_time_s.to_numpy()[rows] + max_wait_s - now - self.lateness.margin_s(now)
-            )
+            budget = request_s[rows] + max_wait_s - now - self.lateness.margin_s(now)
             result = self.ctl.assign(
-                req.origin.to_numpy()[rows],
-                req.origin_pos_m.to_numpy()[rows],
-                req.distance_m.to_numpy()[rows],
+                ledger.origin[rows],
+                ledger.origin_pos_m[rows],
+                ledger.req.distance_m.to_numpy()[rows],
                 budget,
                 fleet.free_edge[avail],
                 fleet.free_pos[avail],
@@ -135,7 +134,7 @@ class Dispatcher:
                         self.lateness.expect(pid, pickup_at)
                     fleet.free_s[v] = dropoff_at + self.cfg.dropoff_duration_s
                     fleet.free_edge[v], fleet.free_pos[v] = ledger.dest[pid]
-                    deadline = req.request_time_s.iat[i] + max_wait_s
+                    deadline = request_s[i] + max_wait_s
                     heapq.heappush(self.deadlines, (deadline, pid))
         for i in waiting:
             if i not in assigned:
@@ -162,6 +161,7 @@ class Dispatcher:
         """Take ``pid`` off taxi ``v``'s plan and out of SUMO."""
         self.fleet.drop(v, pid)
         self.sumo.remove_person(pid)
+        self.sumo.route_changed(self.fleet.ids[v])
 
     def dispatch_deferred(self) -> None:
         """Send the taxis that became idle to the request they were assigned while busy."""

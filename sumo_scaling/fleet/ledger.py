@@ -38,29 +38,35 @@ class RequestLedger:
         self.planned_pickup_s = np.full(n, np.nan)  # when the operator expected the pickup
         self.planned_dropoff_s = np.full(n, np.nan)
         self.assigned_busy = np.zeros(n, bool)  # assigned to a taxi still serving a customer
-        self.row_of = {r: i for i, r in enumerate(requests.request_id)}
+        # the columns read per request in the run, out of pandas once
+        self.ids: list[str] = requests.request_id.tolist()
+        self.request_time_s = requests.request_time_s.to_numpy(float)
+        self.origin = requests.origin.to_numpy(np.int64)
+        self.destination = requests.destination.to_numpy(np.int64)
+        self.origin_pos_m = requests.origin_pos_m.to_numpy(float)
+        self.destination_pos_m = requests.destination_pos_m.to_numpy(float)
+        self.row_of = {r: i for i, r in enumerate(self.ids)}
         self.dest: dict[str, tuple[int, float]] = {}  # person (requests and placeholders)
         self.next_row = 0
 
     def pid(self, i: int) -> str:
-        return self.req.request_id.iat[i]
+        return self.ids[i]
 
     def release(self, until_s: float, sumo: SumoTaxis, served: np.ndarray, meso: bool) -> list[int]:
         """Persons in SUMO for the requests up to ``until_s``; rows returned. Requests the
         operator cannot route (and in meso, rides within one edge) never enter SUMO."""
-        req, added = self.req, []
-        t = req.request_time_s.to_numpy()
-        while self.next_row < len(req) and t[self.next_row] < until_s:
+        added, t = [], self.request_time_s
+        while self.next_row < len(t) and t[self.next_row] < until_s:
             i = self.next_row
             self.next_row += 1
-            o, d = int(req.origin.iat[i]), int(req.destination.iat[i])
+            o, d = int(self.origin[i]), int(self.destination[i])
             # meso cannot drop off a ride that stays within one segment
             if not (served[o] and served[d]) or (meso and o == d):
                 self.status[i] = RequestState.UNROUTABLE
                 continue
-            pid = self.pid(i)
-            arrival = float(req.destination_pos_m.iat[i])
-            if not sumo.add_rider(pid, o, float(req.origin_pos_m.iat[i]), t[i], d, arrival):
+            pid = self.ids[i]
+            arrival = float(self.destination_pos_m[i])
+            if not sumo.add_rider(pid, o, float(self.origin_pos_m[i]), t[i], d, arrival):
                 self.status[i] = RequestState.UNROUTABLE
                 continue
             self.dest[pid] = (d, arrival)

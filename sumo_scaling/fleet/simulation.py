@@ -205,7 +205,7 @@ def _results(
     """Tables and KPIs from SUMO's outputs and the operator's ledger."""
     try:
         taxis, rides = read_tripinfo(tripinfo)
-    except (OSError, ValueError, SyntaxError) as exc:
+    except (OSError, ValueError, KeyError, SyntaxError) as exc:
         taxis, rides = empty_tripinfo()
         outcome = {
             "complete": False,

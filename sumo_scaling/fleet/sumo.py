@@ -192,7 +192,8 @@ class SumoTaxis:
     def __init__(self, network: Network, errors: ErrorLog):
         self.net, self.errors = network, errors
         self.reservation: dict[str, str] = {}  # person -> reservation id
-        self._routes: dict[str, tuple[tuple, np.ndarray]] = {}  # vehicle -> (route, edge rows)
+        # vehicle -> its route's edge rows, until a call of ours may change that route
+        self._routes: dict[str, np.ndarray] = {}
 
     def insert_fleet(
         self, ctl: FleetController, fleet: int, meso: bool, seed: int
@@ -285,6 +286,7 @@ class SumoTaxis:
         """Send taxi ``vid`` to pick up and drop off ``pid``; False (logged) if SUMO refuses."""
         import libsumo
 
+        self.route_changed(vid)
         try:
             libsumo.vehicle.dispatchTaxi(vid, [self.reservation[pid]] * 2)
         except (libsumo.TraCIException, KeyError) as exc:
@@ -318,9 +320,14 @@ class SumoTaxis:
 
         try:
             k = libsumo.vehicle.getRouteIndex(vid)
-            if k < 0 or libsumo.vehicle.getRoadID(vid).startswith(":"):
+            road = libsumo.vehicle.getRoadID(vid)
+            if k < 0 or road.startswith(":"):
                 return None
-            route = self._route_rows(vid)[k:]
+            route = self._route_rows(vid)
+            if k >= len(route) or route[k] != self.net.index([road])[0]:
+                self.route_changed(vid)  # changed by SUMO itself
+                route = self._route_rows(vid)
+            route = route[k:]
             pos = libsumo.vehicle.getLanePosition(vid)
         except (libsumo.TraCIException, KeyError):
             return None
@@ -328,14 +335,19 @@ class SumoTaxis:
         return (route[: at[-1] + 1], pos) if len(at) else None
 
     def _route_rows(self, vid: str) -> np.ndarray:
-        """Edge rows of a vehicle's route, looked up again only when SUMO changed it."""
+        """Edge rows of a vehicle's route, asked of SUMO again after :meth:`route_changed`
+        (a taxi's route grows by every edge it drove, so asking is costly)."""
         import libsumo
 
-        route = libsumo.vehicle.getRoute(vid)
-        cached = self._routes.get(vid)
-        if cached is None or cached[0] != route:
-            cached = self._routes[vid] = (route, self.net.index(route))
-        return cached[1]
+        rows = self._routes.get(vid)
+        if rows is None:
+            rows = self._routes[vid] = self.net.index(libsumo.vehicle.getRoute(vid))
+        return rows
+
+    def route_changed(self, vid: str) -> None:
+        """A call that may have changed the route of ``vid`` (a dispatch, a cancelled
+        customer, a new target)."""
+        self._routes.pop(vid, None)
 
     @staticmethod
     def exists(vid: str) -> bool:
@@ -353,6 +365,7 @@ class SumoTaxis:
         leaves the network)."""
         import libsumo
 
+        self.route_changed(vid)
         try:
             if libsumo.vehicle.getLaneID(vid) == "":
                 return  # parked at a stop: SUMO idles it there
