@@ -56,7 +56,11 @@ def _request_placement(o: Option) -> bool:
 
 
 def _simulate_setting(o: Option) -> bool:
-    return _request_placement(o) or o.dest in ("output.dir", "calibration.cluster")
+    return _request_placement(o) or o.dest in (
+        "output.dir",
+        "calibration.cluster",
+        "calibration.jobs",
+    )
 
 
 def _evaluate_setting(o: Option) -> bool:

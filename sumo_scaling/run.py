@@ -116,6 +116,7 @@ def run_fleet(sc: Scenario, progress: bool = False, network: Network | None = No
         tune_speeds=correction is None,
         progress=progress,
         cluster=sc.calibration.cluster,
+        jobs=sc.calibration.jobs,
     )
     return FleetResult(out, sweep=table)
 

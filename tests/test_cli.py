@@ -346,6 +346,7 @@ def test_bad_simulate_options(midtown_net, midtown_trips, tmp_path):
     cases = (
         (["--fleet", "5", "--weights", other], ("other_network.xml", "another network")),
         (["--fleet", "0"], ("fleet",)),
+        (["--fleet", "10000000"], ("fleet must fit on the network", "room for")),
         (["--fleet", "5", "--begin", "25:99"], ("--begin", "HH:MM")),
         (["--fleet", "5", "--begin", "10:00", "--end", "09:00"], ("begin", "end")),
         (["--fleet", "5", "--speed-correction", "fast"], ("--speed-correction",)),

@@ -1,4 +1,5 @@
-"""Fits on a real Dask cluster: a scheduler and two workers on loopback, started as a user would."""
+"""Fits and fleet runs on a real Dask cluster: a scheduler and two workers on loopback, started as a
+user would."""
 
 import shutil
 import socket
@@ -9,6 +10,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -19,6 +21,7 @@ from sumo_scaling.calibration.config import CalibrationConfig
 from sumo_scaling.calibration.outputs import write_outputs
 from sumo_scaling.calibration.pipeline import calibrate
 from sumo_scaling.core.network import load_network
+from sumo_scaling.core.weights import TravelTimes
 from sumo_scaling.core.zones import load_zone_map, zone_level_records
 
 distributed = pytest.importorskip("distributed", reason="dask.distributed: the cluster extra")
@@ -238,37 +241,81 @@ def test_a_sweep_on_dask_workers_gives_the_local_bytes(midtown_net, root, tmp_pa
     assert (tmp_path / "dask" / "slow_15" / "tripinfo.xml").is_file()
 
 
-def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path):
+def _killing_a_busy_worker(
+    watcher: Any, workers: dict[str, subprocess.Popen], prefix: str, killed: list[str]
+) -> threading.Thread:
+    """A started thread that SIGKILLs the first worker seen running a task whose key starts
+    with ``prefix``, recording its name in ``killed``."""
     import signal
 
-    address, scheduler = _scheduler_alone()
-    workers = {name: _worker(address, name, "--no-nanny") for name in ("w0", "w1")}
-    watcher = distributed.Client(address, timeout="60s")
-    killed: list[str] = []
-
-    def kill_a_busy_worker() -> None:
-        """SIGKILL the first worker seen running a fit task."""
-        deadline = time.monotonic() + 60
+    def kill() -> None:
+        deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not killed:
             for addr, keys in watcher.processing().items():
-                if any(str(k).startswith("run-") for k in keys):
+                if any(str(k).startswith(prefix) for k in keys):
                     name = watcher.scheduler_info()["workers"][addr]["name"]
                     workers[name].send_signal(signal.SIGKILL)
                     killed.append(name)
                     return
             time.sleep(0.02)
 
+    thread = threading.Thread(target=kill)
+    thread.start()
+    return thread
+
+
+def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path):
+    address, scheduler = _scheduler_alone()
+    workers = {name: _worker(address, name, "--no-nanny") for name in ("w0", "w1")}
+    watcher = distributed.Client(address, timeout="60s")
+    killed: list[str] = []
     try:
         watcher.wait_for_workers(2, timeout=60)
         _calibrate(grid_net, trips_file, tmp_path / "local")
-        thread = threading.Thread(target=kill_a_busy_worker)
-        thread.start()
+        thread = _killing_a_busy_worker(watcher, workers, "run-", killed)
         _calibrate(grid_net, trips_file, tmp_path / "dask", address)
         thread.join()
         assert killed, "no fit task was seen running"
         for name in OUTPUTS:
             local = (tmp_path / "local" / name).read_bytes()
             assert (tmp_path / "dask" / name).read_bytes() == local, name
+    finally:
+        watcher.close()
+        _stop(scheduler, *workers.values())
+
+
+def test_a_worker_killed_mid_sweep_changes_nothing(midtown_net, root, tmp_path):
+    """The fleet run of the killed worker runs again on the other; the sweep's files are the
+    local ones, each run's written once."""
+    from sumo_scaling.fleet.config import SimulationConfig
+    from sumo_scaling.fleet.requests import build_requests
+    from sumo_scaling.fleet.sweep import run_sweep
+
+    net = load_network(midtown_net)
+    begin, end = 21 * 3600.0, 21 * 3600.0 + 900
+    trips = root / "scenarios" / "data" / "yellow_tripdata_2016-06-09_2105.csv"
+    requests, routes, _ = build_requests(net, trips, begin, end)
+    config = SimulationConfig(begin_s=begin, end_s=end)
+    free = [TravelTimes.free_flow(net)]
+    address, scheduler = _scheduler_alone()
+    workers = {name: _worker(address, name, "--no-nanny") for name in ("w0", "w1")}
+    watcher = distributed.Client(address, timeout="60s")
+    killed: list[str] = []
+    try:
+        watcher.wait_for_workers(2, timeout=60)
+        here, dask = tmp_path / "here", tmp_path / "dask"
+        run_sweep(net, requests, routes, config, [10, 20, 30], free, here, tune_speeds=False)
+        thread = _killing_a_busy_worker(watcher, workers, "_simulate_files", killed)
+        run_sweep(net, requests, routes, config, [10, 20, 30], free, dask, False, cluster=address)
+        thread.join()
+        assert killed, "no fleet run was seen running"
+        assert sorted(p.name for p in dask.iterdir() if p.is_dir()) == [
+            "free_10",
+            "free_20",
+            "free_30",
+        ]
+        for name in ("sweep.csv", "free_10/kpis.json", "free_30/requests.parquet"):
+            assert (dask / name).read_bytes() == (here / name).read_bytes(), name
     finally:
         watcher.close()
         _stop(scheduler, *workers.values())

@@ -276,6 +276,18 @@ def test_bad_fleet_is_one_line_error(midtown_net, root, tmp_path, capsys):
     assert code == 2 and len(err) == 1 and "fleet" in err[0]
 
 
+def test_taxis_are_placed_within_each_edges_room():
+    from sumo_scaling.fleet.sumo import _draw_start_edges
+
+    edges, weight = np.arange(10, 20), np.r_[100.0, np.ones(9)]
+    room = np.full(10, 3)
+    drawn = _draw_start_edges(np.random.default_rng(1), edges, weight, room, 30)
+    assert (np.bincount(drawn - 10, minlength=10) == 3).all()  # the heavy edge's overflow moved
+    ample = _draw_start_edges(np.random.default_rng(1), edges, weight, np.full(10, 99), 30)
+    plain = edges[np.random.default_rng(1).choice(10, size=30, p=weight / weight.sum())]
+    assert (ample == plain).all()
+
+
 def test_a_customer_sumo_removes_with_its_taxi_is_never_read_again(grid_net, tmp_path):
     """SUMO removes a taxi (at a jam teleport beyond its route's end) with its customer but
     keeps the customer's reservation among the assigned ones, whose persons libsumo then reads
@@ -562,3 +574,16 @@ def test_pickups_are_planned_with_the_lateness_the_operator_sees(setup, tmp_path
         assert len(later) >= 30
         late_share[q] = (later.status == "late").mean()
     assert late_share[0.95] < 0.25 < late_share[0.0]
+
+
+def test_a_sweep_in_local_processes_gives_the_bytes_of_one_process(setup, tmp_path):
+    from sumo_scaling.fleet.sweep import run_sweep
+
+    net, requests, routes = setup
+    config = SimulationConfig(begin_s=BEGIN, end_s=BEGIN + 600)
+    nets = [TravelTimes.free_flow(net)]
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        run_sweep(net, requests, routes, config, [10, 20], nets, out, tune_speeds=False, jobs=jobs)
+    for name in ("sweep.csv", "free_10/kpis.json", "free_20/requests.parquet"):
+        assert (tmp_path / "jobs2" / name).read_bytes() == (tmp_path / "jobs1" / name).read_bytes()

@@ -208,6 +208,34 @@ def test_forked_as_completed_yields_each_index_as_it_finishes():
     assert done[-1] == (0, 0)
 
 
+def test_forked_map_runs_again_the_items_of_a_process_that_died(tmp_path):
+    """A process killed mid-item (as by a crash in libsumo) costs a restart, not the map; one
+    that dies on every try ends in one clear error."""
+    import os
+    import signal
+
+    from sumo_scaling.core.cluster import LOST_ITEM_RESENDS, forked_as_completed, forked_map
+    from sumo_scaling.core.errors import InputError
+
+    def dies_once(i: int) -> int:
+        marker = tmp_path / f"died{i}"
+        if i == 2 and not marker.exists():
+            marker.touch()
+            os.kill(os.getpid(), signal.SIGKILL)
+        return 10 * i
+
+    assert list(forked_map(dies_once, range(6), workers=2, ahead=2)) == [10 * i for i in range(6)]
+    (tmp_path / "died2").unlink()
+    assert sorted(forked_as_completed(dies_once, range(6), 2, 2)) == [(i, 10 * i) for i in range(6)]
+
+    def always_dies(i: int) -> int:
+        os.kill(os.getpid(), signal.SIGKILL)
+        return i
+
+    with pytest.raises(InputError, match=f"died {LOST_ITEM_RESENDS + 1} times"):
+        list(forked_map(always_dies, range(3), workers=2))
+
+
 def test_trim_heap_hands_a_threads_freed_arrays_back():
     import platform
     import subprocess

@@ -40,7 +40,10 @@ class CalibrationConfig:
     pool: str = setting("none", "fold days onto one by time of day", choices=POOLS)
     seed: int = setting(0, "random seed of folds and zone placement")
     jobs: int = setting(
-        0, "processes that place trips and fit (0: one per core)", low=0, rule="0 or more"
+        0,
+        "processes that place trips, fit, and run the fleet's simulations (0: one per core)",
+        low=0,
+        rule="0 or more",
     )
     solvers: Mapping[str, str] = setting(
         {},

@@ -14,8 +14,8 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from functools import partial
 from typing import Any
 
 from .errors import InputError
@@ -184,18 +184,19 @@ def forked_map(
 ) -> Iterator[Any]:
     """``fn(item)`` for every item, in the items' order: in ``workers`` forked processes, which
     inherit ``fn`` and all it holds (only the items and the results travel), at most ``ahead``
-    items out at a time (None: all); with one worker, here."""
+    items out at a time (None: all); with one worker, here. Items whose process died are run
+    again (:class:`_ForkedPool`)."""
     if workers <= 1:
         yield from map(fn, items)
         return
-    with _forked_pool(fn, workers) as submit:
+    with _ForkedPool.open(fn, workers) as pool:
         out: deque = deque()
         for item in items:
-            out.append(submit(item))
+            out.append(pool.submit(item))
             if ahead is not None and len(out) >= ahead:
-                yield out.popleft().result()
+                yield pool.result(out.popleft())
         while out:
-            yield out.popleft().result()
+            yield pool.result(out.popleft())
 
 
 def forked_as_completed(
@@ -207,25 +208,76 @@ def forked_as_completed(
         yield from enumerate(map(fn, items))
         return
     source = enumerate(items)
-    with _forked_pool(fn, workers) as submit:
-        pending = {submit(item): i for i, item in itertools.islice(source, ahead)}
+    with _ForkedPool.open(fn, workers) as pool:
+        pending = {pool.submit(item): i for i, item in itertools.islice(source, ahead)}
         while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                yield pending.pop(future), future.result()
-                for i, item in itertools.islice(source, 1):
-                    pending[submit(item)] = i
+            done = pool.first_done(list(pending))
+            yield pending.pop(done), pool.result(done)
+            for i, item in itertools.islice(source, 1):
+                pending[pool.submit(item)] = i
 
 
-@contextmanager
-def _forked_pool(fn: Callable, workers: int) -> Iterator[Callable[[Any], Future]]:
-    """``submit(item)`` of ``fn(item)`` to ``workers`` forked processes."""
-    _FORKED.append(fn)
-    try:
-        with ProcessPoolExecutor(workers, mp.get_context("fork")) as pool:
-            yield partial(pool.submit, _call_forked, len(_FORKED) - 1)
-    finally:
-        _FORKED.pop()
+class _Task:
+    """An item sent to a :class:`_ForkedPool` and its future there (replaced when resent)."""
+
+    def __init__(self, item: Any, future: Future):
+        self.item, self.future = item, future
+
+
+class _ForkedPool:
+    """Forked processes running ``fn``: when one dies (a crash in a native library, the
+    out-of-memory killer), the pool is started again and every unfinished item is sent again,
+    up to :data:`LOST_ITEM_RESENDS` times in all; then InputError."""
+
+    def __init__(self, at: int, workers: int):
+        self.at, self.workers, self.restarts = at, workers, 0
+        self.tasks: list[_Task] = []
+        self.pool = self._start()
+
+    @classmethod
+    @contextmanager
+    def open(cls, fn: Callable, workers: int) -> Iterator[_ForkedPool]:
+        _FORKED.append(fn)
+        pool = cls(len(_FORKED) - 1, workers)
+        try:
+            yield pool
+        finally:
+            pool.pool.shutdown(cancel_futures=True)
+            _FORKED.pop()
+
+    def _start(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(self.workers, mp.get_context("fork"))
+
+    def submit(self, item: Any) -> _Task:
+        task = _Task(item, self.pool.submit(_call_forked, self.at, item))
+        self.tasks.append(task)
+        return task
+
+    def result(self, task: _Task) -> Any:
+        while True:
+            try:
+                out = task.future.result()
+            except BrokenProcessPool:
+                self._restart()
+                continue
+            self.tasks.remove(task)
+            return out
+
+    def first_done(self, tasks: list[_Task]) -> _Task:
+        done, _ = wait([t.future for t in tasks], return_when=FIRST_COMPLETED)
+        return next(t for t in tasks if t.future in done)
+
+    def _restart(self) -> None:
+        if self.restarts >= LOST_ITEM_RESENDS:
+            raise InputError(
+                f"local worker processes died {self.restarts + 1} times; the run stopped"
+            )
+        self.restarts += 1
+        self.pool.shutdown(cancel_futures=True)
+        self.pool = self._start()
+        for task in self.tasks:
+            if not (task.future.done() and task.future.exception() is None):
+                task.future = self.pool.submit(_call_forked, self.at, task.item)
 
 
 def _call_forked(at: int, item: Any) -> Any:

@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import dijkstra
 from ..core.geojson import inside_rings
 from ..core.network import Network
 from ..core.routing import closing_arcs
+from ..core.settings import SettingError
 from .config import OperatorParams
 
 #: Shortest edge a taxi waits on: room for a pickup and a drop-off stop more than a vehicle apart.
@@ -26,6 +27,9 @@ MIN_WAIT_EDGE_M = 20.0
 #: first, where the new customer cannot board the still full taxi.
 MIN_STOP_GAP_M = 10.0
 
+
+#: Length of lane a waiting taxi takes when the fleet is placed (a car and its gap).
+TAXI_ROOM_M = 7.5
 
 #: Vehicles considered per request: the nearest ones by estimated pickup time.
 MAX_CANDIDATES = 30
@@ -93,6 +97,27 @@ class FleetController:
         else:
             self.region_of_edge, self.region_xy = _zone_regions(network, zones)
         self.region_target = self._region_targets()
+
+    def start_edges(self, meso: bool) -> np.ndarray:
+        """The edges the fleet is placed on (in meso, those followed by another waiting edge)."""
+        ok = self.wait_edge & (self.wait_next >= 0) if meso else self.wait_edge
+        return np.flatnonzero(ok)
+
+    def start_room(self, edges: np.ndarray) -> np.ndarray:
+        """How many taxis each of ``edges`` holds when the fleet is placed."""
+        net = self.network
+        return (np.floor(net.length_m[edges] / TAXI_ROOM_M) * net.n_lanes[edges]).astype(np.int64)
+
+    def check_fleet_fits(self, fleet: int, meso: bool) -> None:
+        """SettingError (of ``fleet``) if the network has no room to place ``fleet`` taxis."""
+        edges = self.start_edges(meso)
+        room = int(self.start_room(edges).sum())
+        if fleet > room:
+            raise SettingError(
+                "fleet",
+                f"must fit on the network: {self.network.path.name} has room for {room} waiting "
+                f"taxis on its {len(edges)} edges of at least {MIN_WAIT_EDGE_M:g} m, got {fleet}",
+            )
 
     def _wait_successors(self) -> np.ndarray:
         """Per edge, one following edge a taxi may wait on (-1: none)."""

@@ -79,13 +79,14 @@ def simulate(
     config = config.validated()
     traveltimes = traveltimes or TravelTimes.free_flow(network)
     clock = time.perf_counter()
+    zones = region_rings(config.zones) if config.zones else None
+    ctl = FleetController(network, config.operator, config.cell_m, zones=zones)
+    ctl.check_fleet_fits(config.fleet, config.meso)
     tmp = tempfile.TemporaryDirectory(prefix="sumo-scaling-sim-") if out_dir is None else None
     out = Path(tmp.name if tmp is not None else out_dir)
     work = out / ".sumo"
     work.mkdir(parents=True, exist_ok=True)
     tripinfo = work / "tripinfo.xml"
-    zones = region_rings(config.zones) if config.zones else None
-    ctl = FleetController(network, config.operator, config.cell_m, zones=zones)
     ledger, errors = RequestLedger(requests), ErrorLog()
     sumo = SumoTaxis(network, errors)
     least_s = traveltimes.least(config.begin_s, config.end_s, network)

@@ -174,6 +174,24 @@ def taxi_ids(fleet: int) -> list[str]:
     return [f"taxi{i}" for i in range(fleet)]
 
 
+def _draw_start_edges(
+    rng: np.random.Generator, edges: np.ndarray, weight: np.ndarray, room: np.ndarray, n: int
+) -> np.ndarray:
+    """``n`` edges drawn from ``edges`` by ``weight``, none more often than its ``room``: the
+    draws beyond an edge's room are drawn again among the edges with room left."""
+    drawn = rng.choice(len(edges), size=n, p=weight / weight.sum())
+    while True:
+        # the k-th draw of an edge is beyond its room when k >= room
+        order = np.argsort(drawn, kind="stable")
+        first = np.searchsorted(drawn[order], drawn[order], side="left")
+        beyond = order[np.arange(n) - first >= room[drawn[order]]]
+        if len(beyond) == 0:
+            return edges[drawn]
+        left = room - np.bincount(np.delete(drawn, beyond), minlength=len(edges))
+        w = np.where(left > 0, weight, 0.0)
+        drawn[beyond] = rng.choice(len(edges), size=len(beyond), p=w / w.sum())
+
+
 class ErrorLog:
     """libsumo errors of a run: a count and the first ``keep`` messages."""
 
@@ -203,12 +221,11 @@ class SumoTaxis:
         import libsumo
 
         rng = np.random.default_rng(seed)
-        ok = ctl.wait_edge & (ctl.wait_next >= 0) if meso else ctl.wait_edge
-        served = np.flatnonzero(ok)
+        served = ctl.start_edges(meso)
         if len(served) == 0:
             raise InputError(f"{self.net.path}: no connected edge long enough for taxis")
-        w = self.net.length_m[served]
-        edge = rng.choice(served, size=fleet, p=w / w.sum())
+        room = ctl.start_room(served)
+        edge = _draw_start_edges(rng, served, self.net.length_m[served], room, fleet)
         pos = self.net.length_m[edge] * rng.uniform(0.1, 0.9, fleet)
         # meso places a vehicle at the start of its first segment; a taxi whose first stop is on
         # that edge in a run beginning at time 0 never leaves it: it waits on the next edge

@@ -15,8 +15,10 @@ import scipy.sparse as sp
 from ..core.executor import Executor
 from ..core.files import write_atomic, write_table, write_text_atomic
 from ..core.network import Network
+from ..core.progress import progress_bar
 from ..core.weights import TravelTimes
 from .config import SimulationConfig
+from .operator import FleetController
 from .plots import plot_fleet_sweep
 from .simulation import simulate
 from .tuning import TuningOptions, tune_window
@@ -97,6 +99,21 @@ def _simulate_files(run: SweepRun, inputs: SweepInputs) -> tuple[dict, dict[str,
         return res.kpis, {path.name: path.read_bytes() for path in res.written.values()}
 
 
+def _simulate_into(run: SweepRun, inputs: SweepInputs, out: Path, progress: bool) -> dict:
+    """A run's KPIs, its files written into its directory under ``out``."""
+    res = simulate(
+        inputs.network,
+        inputs.requests,
+        inputs.route_matrix,
+        run.config,
+        run.traveltimes,
+        out / run.name,
+        progress=progress,
+        driving=run.driving,
+    )
+    return res.kpis
+
+
 def run_sweep(
     network: Network,
     requests: pd.DataFrame,
@@ -108,21 +125,24 @@ def run_sweep(
     tune_speeds: bool = True,
     progress: bool = False,
     cluster: str = "",
+    jobs: int = 1,
 ) -> pd.DataFrame:
     """Simulate every fleet size on every network; writes ``sweep.csv``, ``sweep.parquet``,
     ``fleet_sweep.png``, ``replay.json`` and one directory of results per run.
 
     With ``tune_speeds`` each network's driving speeds are tuned first (:func:`tuned_driving`;
-    otherwise edges are driven at their times over ``base.speed_correction``). With ``cluster``
-    (see :func:`sumo_scaling.core.cluster.connect`) the tunings and then the runs are Dask
-    tasks, one SUMO process each (workers need ``--nthreads 1``: libsumo runs one simulation per
-    process); their files come back to ``out_dir``.
+    otherwise edges are driven at their times over ``base.speed_correction``). The tunings and
+    then the runs are independent tasks, one SUMO process each (libsumo runs one simulation per
+    process): in ``jobs`` local processes (0: one per core; 1: this process, with a progress
+    bar per run), or with ``cluster`` (see :func:`sumo_scaling.core.cluster.connect`) on Dask
+    workers (with ``--nthreads 1``), whose files come back to ``out_dir``.
     """
+    FleetController(network, base.operator, base.cell_m).check_fleet_fits(max(fleets), base.meso)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     replays, driving = [], {tt.name: None for tt in traveltimes}
     margin = {tt.name: base.first_margin_s for tt in traveltimes}
-    with Executor.open(cluster, 1, progress) as executor:  # locally: runs in this process
+    with Executor.open(cluster, jobs, progress) as executor:
         inputs = SweepInputs(network, requests, route_matrix)
         if executor.on_cluster:
             inputs = replace(inputs, network_file=Path(network.path).read_bytes())
@@ -142,19 +162,13 @@ def run_sweep(
             for fleet in fleets
         ]
         if not executor.on_cluster:
-            kpis = [
-                simulate(
-                    network,
-                    requests,
-                    route_matrix,
-                    r.config,
-                    r.traveltimes,
-                    out / r.name,
-                    progress=progress,
-                    driving=r.driving,
-                ).kpis
-                for r in runs
-            ]
+            alone = executor.workers == 1  # one run at a time: each shows its own progress
+            here = {"inputs": inputs, "out": out, "progress": progress and alone}
+            with progress_bar(progress and not alone, "fleet runs", " runs", len(runs)) as bar:
+                kpis = []
+                for k in executor.map(_simulate_into, runs, here):
+                    kpis.append(k)
+                    bar.update(1)
         else:
             kpis = []
             for run, (k, files) in zip(
