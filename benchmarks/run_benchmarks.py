@@ -691,6 +691,11 @@ def bench_controller(net, factor: float, repeats: int = 20) -> dict:
     }
 
 
+def _peak_rss_gib() -> float:
+    """This process's peak resident memory so far (SUMO runs inside it, through libsumo)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
 def bench_fleet(
     net, window: str, fleets=(1500, 7500), modes=("meso", "micro"), weights: str = ""
 ) -> list[dict]:
@@ -724,9 +729,13 @@ def bench_fleet(
                 "served_share": k["served_share"],
                 "complete": k["complete"],
                 "failure": k["failure"],
+                "libsumo_errors": k["libsumo_errors"],
+                "lost_in_sumo": k["lost_in_sumo"],
                 "simulated_s": k["simulated_s"],
                 "wall_s": round(res.wall_s, 1),
                 "real_time_factor": round(k["simulated_s"] / res.wall_s, 1),
+                # the process's peak so far: this run's where a benchmark runs one size
+                "peak_rss_gib": round(_peak_rss_gib(), 2),
             }
             print("fleet", row, flush=True)
             out.append(row)
@@ -926,7 +935,9 @@ def print_table(result: dict) -> None:
         print(
             f"| fleet {f['fleet']} {f['mode']}, {f['window']}, {times} edge times, "
             f"{f['requests']:,} requests | "
-            f"{f['wall_s']} s wall, {f['real_time_factor']}x real time{ended} |"
+            f"{f['wall_s']} s wall, {f['real_time_factor']}x real time{ended}"
+            + (f", peak {f['peak_rss_gib']} GiB" if "peak_rss_gib" in f else "")
+            + " |"
         )
 
 
