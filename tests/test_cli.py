@@ -3,6 +3,7 @@ import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import libsumo
 import numpy as np
@@ -499,3 +500,13 @@ def test_warnings_go_through_one_logger_as_one_line_each(monkeypatch, capsys):
     assert lines[0] == "sumo-scaling: warning: rsm failed on the period beginning 0 s"
     assert lines[1].startswith("sumo-scaling: warning: a library's warning (UserWarning in ")
     assert len(lines) == 2 and log.LOGGER.level == logging.WARNING
+
+
+def test_every_shipped_scenario_loads(root):
+    from sumo_scaling.scenario import load_scenario
+
+    paths = sorted((root / "scenarios").glob("*.toml"))
+    assert len(paths) >= 4
+    for path in paths:
+        sc = load_scenario(path)
+        assert sc.trip_files and all(Path(f).is_file() for f in sc.trip_files), path

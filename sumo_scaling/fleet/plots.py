@@ -10,12 +10,12 @@ from ..core.figures import figure, save_png
 
 
 def plot_fleet_sweep(table: pd.DataFrame, path: Path) -> Path:
-    """Served share, profit and waiting time against fleet size, one line per network."""
+    """Served share, profit and mean waiting time against fleet size, one line per network."""
     fig, axes = figure(1, 3, figsize=(13, 3.8))
     panels = (
         ("served_share", "served requests [-]"),
         ("profit_usd", "profit [$]"),
-        ("wait_median_s", "median waiting time [s]"),
+        ("wait_mean_s", "mean waiting time [s]"),
     )
     for ax, (col, label) in zip(axes, panels):
         for name, rows in table.groupby("network", sort=False):
