@@ -121,6 +121,12 @@ def _print_summary(summary: dict, out: Path) -> None:
                     f"{method:8} {kind:10} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
                     f"{r['exact_share']:11.2%}"
                 )
+    for name, res in summary.get("baselines", {}).items():
+        r = res.get("held_out")
+        if r and r["n"]:
+            print(f"{name:8} {'held_out':10} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f}")
+        elif "skipped" in res:
+            print(f"{name:8} skipped: {res['skipped']}")
     print(f"outputs in {out}")
 
 
@@ -199,6 +205,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
             f"{name[-40:]:40} {r['n']:7d} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
             f"{r['mean_abs_s'] / 60:11.2f} {r['rmsle']:.3f}"
         )
+    for name, res in s.get("baselines", {}).items():
+        if "held_out" in res:
+            r = res["held_out"]
+            print(
+                f"{name + ' (held out)':40} {r['n']:7d} {r['p50_s'] / 60:10.2f} "
+                f"{r['p95_s'] / 60:10.2f} {r['mean_abs_s'] / 60:11.2f} {r['rmsle']:.3f}"
+            )
     print(f"outputs in {sc.out_dir}")
 
 

@@ -22,7 +22,7 @@ SUMMARY_KEYS = {
     "software",
     "timings_s",
 }
-STAT_KEYS = {"p5_s", "p25_s", "p50_s", "p75_s", "p95_s", "max_s", "exact_share", "n"}
+STAT_KEYS = {"p5_s", "p25_s", "p50_s", "p75_s", "p95_s", "max_s", "exact_share", "rmsle", "n"}
 
 
 def cli_process(*args, cwd=None):

@@ -44,6 +44,9 @@ def test_ssm_asm_beat_mfm_held_out_when_factors_vary_by_region(grid_net, tmp_pat
     assert held["ssm"] < 0.7 * held["mfm"]
     assert held["asm"] < 0.7 * held["mfm"]
     assert cal.summary["methods"]["mfm"]["held_out"]["n"] == len(cal.trips)
+    # the black-box baselines on the same folds, beside the methods
+    assert cal.summary["baselines"]["knn15"]["held_out"]["n"] == len(cal.trips)
+    assert np.isfinite(cal.trips.knn15_held_out_s).all()
 
 
 def test_every_output_factor_respects_the_bounds(grid_net, tmp_path):

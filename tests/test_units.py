@@ -266,3 +266,35 @@ print(before - rss_mib())
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert float(out.stdout) > 200, "MiB handed back"
+
+
+def test_knn_baseline_averages_the_nearest_trips_of_its_period_in_other_folds():
+    from sumo_scaling.calibration.baselines import knn_held_out_s
+
+    rng = np.random.default_rng(0)
+    n = 200
+    near_a = rng.random(n) < 0.5  # two places: trips near A take 100 s, near B 500 s
+    xy = np.where(near_a[:, None], 0.0, 5000.0) + rng.normal(0, 50, (n, 4))
+    trips = pd.DataFrame(xy, columns=["pickup_x", "pickup_y", "dropoff_x", "dropoff_y"])
+    trips["duration_s"] = np.where(near_a, 100.0, 500.0)
+    trips["period"], trips["fold"] = 0, np.arange(n) % 5
+    other = trips.assign(period=1, duration_s=9999.0)  # the same places in another period
+    held = knn_held_out_s(pd.concat([trips, other], ignore_index=True), k=15)
+    assert np.allclose(held[:n], trips.duration_s) and np.allclose(held[n:], 9999.0)
+
+
+def test_gbm_baseline_learns_duration_from_distance():
+    pytest.importorskip("sklearn")
+    from sumo_scaling.calibration.baselines import gbm_held_out_s
+
+    rng = np.random.default_rng(1)
+    n = 2000
+    dist = rng.uniform(500, 8000, n)
+    trips = pd.DataFrame(
+        rng.uniform(0, 9000, (n, 4)), columns=["pickup_x", "pickup_y", "dropoff_x", "dropoff_y"]
+    )
+    trips["network_distance_m"], trips["free_flow_s"] = dist, dist / 10
+    trips["period_begin_s"], trips["fold"] = 0.0, np.arange(n) % 5
+    trips["duration_s"] = 60 + dist / 5 * np.exp(rng.normal(0, 0.05, n))
+    held = gbm_held_out_s(trips)
+    assert np.median(np.abs(held - trips.duration_s) / trips.duration_s) < 0.05

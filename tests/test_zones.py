@@ -350,7 +350,10 @@ def test_same_seed_same_bytes_and_evaluate_scores_weights(grid_zone_trips, tmp_p
     assert {"n", "p50_s", "p95_s", "mean_abs_s", "rmsle"} <= set(rsm)
     assert rsm["mean_abs_s"] < mfm["mean_abs_s"]  # the halves' speeds, not one factor
     pred = pd.read_parquet(tmp_path / "eval" / "predictions.parquet")
-    assert len(pred) == 2 * summary["n_trips_used"]
+    assert (pred.weights.value_counts() == summary["n_trips_used"]).all()
+    # the baselines, trained and held out on these trips, have rows of their own
+    assert set(pred.weights) == {*weights, "knn15", "gbm"}
+    assert summary["baselines"]["knn15"]["held_out"]["n"] == summary["n_trips_used"]
     assert summary["layout"]["name"] == "tlc-yellow-2015"
 
 

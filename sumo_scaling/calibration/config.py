@@ -62,6 +62,12 @@ class CalibrationConfig:
         "write zone_times_<method>.parquet for trips with coordinates too (zone-level trips "
         "always get them)",
     )
+    baselines: bool = setting(
+        True,
+        "score the black-box baselines held out on the same folds: 15 nearest neighbours, and "
+        "gradient boosting where scikit-learn is installed",
+        negative="no-baselines",
+    )
     placement: PlacementOptions = PlacementOptions()
     rsm: RsmOptions = RsmOptions()
     trip_filter: TripFilter = TripFilter()

@@ -22,7 +22,9 @@ from ..core.files import write_table, write_text_atomic
 from ..core.network import Network, load_network
 from ..core.weights import traveltime_matrix
 from ..core.zones import ZoneMap
+from .baselines import MISSING_LIBRARY, baseline_held_out_s
 from .config import CalibrationConfig
+from .evaluation import assign_folds
 from .pipeline import TripInputs, read_and_place
 
 
@@ -65,9 +67,13 @@ def evaluate_weights(
 
     The trips are read, cleaned and placed by ``config`` (its ``pool`` says which clock the
     weight files' intervals are on: ``all`` and ``weekdays`` the time of day, ``none`` seconds
-    from midnight of the trips' first day).
+    from midnight of the trips' first day). With ``config.baselines`` (and at least 2
+    ``folds``) the black-box baselines are trained and scored on these trips, held out by
+    folds of their periods, beside the weight files (``baselines`` in the summary, their
+    predictions in rows of their own name).
     """
-    config = replace(config.validated(), folds=0)
+    config = config.validated()
+    folds, config = config.folds, replace(config, folds=0)
     net = network if isinstance(network, Network) else load_network(network)
     for path in weight_files:
         traveltime_matrix(path, net)  # a file of another network is refused before any work
@@ -99,8 +105,19 @@ def evaluate_weights(
                 }
             )
         )
+    baselines = {}
+    if config.baselines and folds >= 2:
+        _, period = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
+        folded = trips.assign(period=period, fold=assign_folds(period, folds, config.seed))
+        for name, predicted in baseline_held_out_s(folded, config.seed).items():
+            if predicted is None:
+                baselines[name] = {"skipped": MISSING_LIBRARY}
+                continue
+            baselines[name] = {"held_out": score(predicted, recorded)}
+            parts.append(parts[0].assign(weights=name, predicted_s=predicted))
     summary = {
         "weights": scores,
+        **({"baselines": baselines} if baselines else {}),
         "n_trips_read": read["n_read"],
         "n_trips_used": int(len(trips)),
         "dropped": {k: int(v) for k, v in read["dropped"].items()},
