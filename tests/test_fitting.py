@@ -7,6 +7,7 @@ from sumo_scaling.calibration.config import CalibrationConfig
 from sumo_scaling.calibration.methods import Fit, fill, fit_edges
 from sumo_scaling.calibration.pipeline import calibrate
 from sumo_scaling.calibration.problem import EdgeTerms, average_by_key, upper_bounds
+from sumo_scaling.core.errors import InputError
 from sumo_scaling.core.network import load_network
 
 
@@ -468,3 +469,33 @@ def test_the_plan_fits_every_period_and_fold_once_per_method():
             for f in range(-1, folds)
         ]
         assert sorted(fitted) == sorted(expected), method
+
+
+def test_holding_out_days_scores_each_day_on_a_fit_of_the_others(grid_net, tmp_path):
+    """Four days pooled, the third twice as slow: with whole days held out its trips are
+    predicted by a fit of the other days alone (their factor, 1.5); with folds of each period's
+    trips, by a fit that saw most of that day's trips too."""
+    import pandas as pd
+
+    net = load_network(grid_net)
+    parts = []
+    for day in range(4):
+        factor = np.full(net.n_edges, 3.0 if day == 2 else 1.5)
+        trips, _ = make_trips(grid_net, factor, 60, seed=day, start=f"2016-06-0{6 + day} 08:00:00")
+        parts.append(trips)
+    path = tmp_path / "days.csv"
+    pd.concat(parts, ignore_index=True).to_csv(path, index=False)
+    factor_of_slow_day = {}
+    for holdout in ("folds", "days"):
+        cfg = CalibrationConfig(methods=("mfm",), folds=4, jobs=1, pool="all", holdout=holdout)
+        cal = calibrate(net, path, cfg)
+        day = pd.to_datetime(cal.trips.pickup_time).dt.day.to_numpy()
+        ratio = (cal.trips.mfm_held_out_s / cal.trips.free_flow_s).to_numpy()
+        factor_of_slow_day[holdout] = np.median(ratio[day == 8])
+        if holdout == "days":  # every day is one fold
+            assert (cal.trips.groupby(day).fold.nunique() == 1).all()
+            assert cal.trips.fold.nunique() == 4
+    assert abs(factor_of_slow_day["days"] - 1.5) < 0.03
+    assert factor_of_slow_day["folds"] > 1.7
+    with pytest.raises(InputError, match="holdout days needs a pooled file"):
+        CalibrationConfig(holdout="days").validated()

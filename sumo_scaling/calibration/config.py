@@ -17,6 +17,9 @@ from .periods import validate_period
 from .registry import DEFAULT_SOLVER, METHODS, SOLVERS
 from .rsm import RsmOptions
 
+#: What a held-out fit leaves out (``holdout``).
+HOLDOUTS = ("folds", "days")
+
 
 @dataclass(frozen=True)
 class CalibrationConfig:
@@ -38,6 +41,12 @@ class CalibrationConfig:
         5, "held-out folds per period (0: no held-out evaluation)", low=0, rule="0 or at least 2"
     )
     pool: str = setting("none", "fold days onto one by time of day", choices=POOLS)
+    holdout: str = setting(
+        "folds",
+        "what a held-out fit leaves out: a fold of each period's trips, or whole days of a "
+        "pooled file (each fold a set of days: fitted on the other days, scored on these)",
+        choices=HOLDOUTS,
+    )
     seed: int = setting(0, "random seed of folds and zone placement")
     jobs: int = setting(
         0,
@@ -103,6 +112,12 @@ class CalibrationConfig:
             ) from None
         if config.folds == 1:
             raise SettingError("folds", "must be 0 (no held-out evaluation) or at least 2, got 1")
+        if config.holdout == "days" and (config.pool == "none" or config.folds < 2):
+            raise SettingError(
+                "holdout",
+                "days needs a pooled file (pool weekdays or all) and at least 2 folds, got pool "
+                f"{config.pool} and {config.folds} folds",
+            )
         if config.cluster:
             try:
                 check_address(config.cluster)

@@ -7,6 +7,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import scipy.sparse as sp
 
+from ..core.errors import InputError
+
 
 def assign_folds(group: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
     """Fold 0..folds-1 of every item, balanced within each group (period), reproducible by seed."""
@@ -18,6 +20,20 @@ def assign_folds(group: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
     start = np.searchsorted(sorted_g, sorted_g, side="left")
     rank[order] = np.arange(len(group)) - start
     return rank % max(folds, 1)
+
+
+def day_folds(day: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
+    """Fold 0..folds-1 of every item by its ``day`` (any sortable label): whole days to a fold,
+    the days shuffled by seed and dealt round; InputError with fewer days than folds."""
+    days, of_item = np.unique(np.asarray(day), return_inverse=True)
+    if len(days) < folds:
+        raise InputError(
+            f"holding out days needs at least as many days as folds: the trips span {len(days)}"
+            f" day(s), folds {folds}"
+        )
+    fold_of_day = np.empty(len(days), np.int64)
+    fold_of_day[np.random.default_rng(seed).permutation(len(days))] = np.arange(len(days)) % folds
+    return fold_of_day[of_item.ravel()]
 
 
 def in_sample_times(

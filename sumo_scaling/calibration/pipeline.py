@@ -32,7 +32,7 @@ from ..core.zone_placement import ZonePoints, points_for, zone_summary
 from ..core.zones import ZoneMap, as_zone_map, zone_of_trips
 from .baselines import MISSING_LIBRARY, baseline_held_out_s
 from .config import CalibrationConfig, json_number
-from .evaluation import assign_folds, held_out_times, in_sample_times
+from .evaluation import assign_folds, day_folds, held_out_times, in_sample_times
 from .fitting import FitJob, FitRunner, fit_period, plan_jobs, rsm_windows, run_jobs
 from .methods import Fit
 from .periods import assign_periods
@@ -126,7 +126,11 @@ def _calibrate(net, inputs: TripInputs, config, executor: Executor) -> Calibrati
     trips = placed.trips
     clock = time.perf_counter()
     begin_s, p_of_trip = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
-    folds = assign_folds(p_of_trip, config.folds, config.seed)
+    if config.holdout == "days":
+        day = pd.to_datetime(trips.pickup_time).dt.normalize().to_numpy()
+        folds = day_folds(day, config.folds, config.seed)
+    else:
+        folds = assign_folds(p_of_trip, config.folds, config.seed)
     trips["period"] = p_of_trip
     trips["fold"] = folds if config.folds else -1
     edges = EdgeTerms.of(net, config.min_speed_kmh, config.cell_m)
