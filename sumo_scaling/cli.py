@@ -200,18 +200,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     s = run_evaluation(sc, args.weights, args.pool, progress=not args.quiet).summary
     print(f"trips read {s['n_trips_read']}, used {s['n_trips_used']} ({s['layout']['name']})")
     print(f"{'weights':40} {'n':>7} {'p50 [min]':>10} {'p95 [min]':>10} {'mean [min]':>11} RMSLE")
-    for name, r in s["weights"].items():
+    rows = [(name, r) for name, r in s["weights"].items()]
+    rows += [
+        (f"{n} (held out)", r["held_out"])
+        for n, r in s.get("baselines", {}).items()
+        if "held_out" in r
+    ]
+    for name, r in rows:
         print(
             f"{name[-40:]:40} {r['n']:7d} {r['p50_s'] / 60:10.2f} {r['p95_s'] / 60:10.2f} "
             f"{r['mean_abs_s'] / 60:11.2f} {r['rmsle']:.3f}"
         )
-    for name, res in s.get("baselines", {}).items():
-        if "held_out" in res:
-            r = res["held_out"]
-            print(
-                f"{name + ' (held out)':40} {r['n']:7d} {r['p50_s'] / 60:10.2f} "
-                f"{r['p95_s'] / 60:10.2f} {r['mean_abs_s'] / 60:11.2f} {r['rmsle']:.3f}"
-            )
     print(f"outputs in {sc.out_dir}")
 
 

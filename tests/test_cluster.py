@@ -7,7 +7,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -264,13 +265,24 @@ def _killing_a_busy_worker(
     return thread
 
 
-def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path):
+@contextmanager
+def _killable_workers() -> Iterator[tuple[str, dict[str, subprocess.Popen], Any]]:
+    """A scheduler and two ``--no-nanny`` workers (a killed one stays dead), with a client
+    watching them: the address, the workers by name and the client."""
     address, scheduler = _scheduler_alone()
     workers = {name: _worker(address, name, "--no-nanny") for name in ("w0", "w1")}
     watcher = distributed.Client(address, timeout="60s")
-    killed: list[str] = []
     try:
         watcher.wait_for_workers(2, timeout=60)
+        yield address, workers, watcher
+    finally:
+        watcher.close()
+        _stop(scheduler, *workers.values())
+
+
+def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path):
+    killed: list[str] = []
+    with _killable_workers() as (address, workers, watcher):
         _calibrate(grid_net, trips_file, tmp_path / "local")
         thread = _killing_a_busy_worker(watcher, workers, "run-", killed)
         _calibrate(grid_net, trips_file, tmp_path / "dask", address)
@@ -279,9 +291,6 @@ def test_a_worker_killed_mid_run_changes_nothing(grid_net, trips_file, tmp_path)
         for name in OUTPUTS:
             local = (tmp_path / "local" / name).read_bytes()
             assert (tmp_path / "dask" / name).read_bytes() == local, name
-    finally:
-        watcher.close()
-        _stop(scheduler, *workers.values())
 
 
 def test_a_worker_killed_mid_sweep_changes_nothing(midtown_net, root, tmp_path):
@@ -297,12 +306,8 @@ def test_a_worker_killed_mid_sweep_changes_nothing(midtown_net, root, tmp_path):
     requests, routes, _ = build_requests(net, trips, begin, end)
     config = SimulationConfig(begin_s=begin, end_s=end)
     free = [TravelTimes.free_flow(net)]
-    address, scheduler = _scheduler_alone()
-    workers = {name: _worker(address, name, "--no-nanny") for name in ("w0", "w1")}
-    watcher = distributed.Client(address, timeout="60s")
     killed: list[str] = []
-    try:
-        watcher.wait_for_workers(2, timeout=60)
+    with _killable_workers() as (address, workers, watcher):
         here, dask = tmp_path / "here", tmp_path / "dask"
         run_sweep(net, requests, routes, config, [10, 20, 30], free, here, tune_speeds=False)
         thread = _killing_a_busy_worker(watcher, workers, "_simulate_files", killed)
@@ -316,9 +321,6 @@ def test_a_worker_killed_mid_sweep_changes_nothing(midtown_net, root, tmp_path):
         ]
         for name in ("sweep.csv", "free_10/kpis.json", "free_30/requests.parquet"):
             assert (dask / name).read_bytes() == (here / name).read_bytes(), name
-    finally:
-        watcher.close()
-        _stop(scheduler, *workers.values())
 
 
 def _slow_sum() -> Callable[[np.ndarray], float]:

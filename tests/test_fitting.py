@@ -487,8 +487,12 @@ def test_holding_out_days_scores_each_day_on_a_fit_of_the_others(grid_net, tmp_p
     pd.concat(parts, ignore_index=True).to_csv(path, index=False)
     factor_of_slow_day = {}
     for holdout in ("folds", "days"):
-        cfg = CalibrationConfig(methods=("mfm",), folds=4, jobs=1, pool="all", holdout=holdout)
+        cfg = CalibrationConfig(
+            methods=("mfm",), folds=4, jobs=1, pool="all", holdout=holdout,
+            baselines=holdout == "days",
+        )  # fmt: skip
         cal = calibrate(net, path, cfg)
+        assert ("baselines" in cal.summary) == cfg.baselines  # --no-baselines leaves them out
         day = pd.to_datetime(cal.trips.pickup_time).dt.day.to_numpy()
         ratio = (cal.trips.mfm_held_out_s / cal.trips.free_flow_s).to_numpy()
         factor_of_slow_day[holdout] = np.median(ratio[day == 8])
@@ -499,3 +503,7 @@ def test_holding_out_days_scores_each_day_on_a_fit_of_the_others(grid_net, tmp_p
     assert factor_of_slow_day["folds"] > 1.7
     with pytest.raises(InputError, match="holdout days needs a pooled file"):
         CalibrationConfig(holdout="days").validated()
+    with pytest.raises(InputError, match="the trips span 4 day"):
+        calibrate(
+            net, path, CalibrationConfig(methods=("mfm",), folds=5, pool="all", holdout="days")
+        )

@@ -19,6 +19,7 @@ import pandas as pd
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
+from ..core.accuracy import error_stats
 from ..core.clock import DAY_S
 
 #: Neighbours of the k-nearest-neighbour baseline.
@@ -88,3 +89,19 @@ def gbm_held_out_s(trips: pd.DataFrame, seed: int = 0) -> np.ndarray | None:
 def baseline_held_out_s(trips: pd.DataFrame, seed: int = 0) -> dict[str, np.ndarray | None]:
     """Held-out predictions of every baseline by name (None: its library is not installed)."""
     return {"knn15": knn_held_out_s(trips), "gbm": gbm_held_out_s(trips, seed)}
+
+
+def score_baselines(
+    trips: pd.DataFrame, seed: int = 0, scorer=error_stats
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """Each baseline's held-out ``scorer`` table by name (one whose library is missing says so)
+    and the held-out predictions of those that ran."""
+    recorded = trips.duration_s.to_numpy(float)
+    summary, predicted = {}, {}
+    for name, held in baseline_held_out_s(trips, seed).items():
+        if held is None:
+            summary[name] = {"skipped": MISSING_LIBRARY}
+            continue
+        predicted[name] = held
+        summary[name] = {"held_out": scorer(held, recorded)}
+    return summary, predicted

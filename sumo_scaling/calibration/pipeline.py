@@ -30,7 +30,7 @@ from ..core.trips import ReadCounts, iter_trips, trip_layout
 from ..core.versions import package_versions
 from ..core.zone_placement import ZonePoints, points_for, zone_summary
 from ..core.zones import ZoneMap, as_zone_map, zone_of_trips
-from .baselines import MISSING_LIBRARY, baseline_held_out_s
+from .baselines import score_baselines
 from .config import CalibrationConfig, json_number
 from .evaluation import assign_folds, day_folds, held_out_times, in_sample_times
 from .fitting import FitJob, FitRunner, fit_period, plan_jobs, rsm_windows, run_jobs
@@ -148,6 +148,11 @@ def _calibrate(net, inputs: TripInputs, config, executor: Executor) -> Calibrati
     factors, observed, methods = _evaluate(
         config.methods, problem, trips, rows_of, folds, fits, failures, begin_s
     )
+    baselines = {}
+    if config.baselines and config.folds >= 2:
+        baselines, predicted = score_baselines(trips, config.seed)
+        for name, held in predicted.items():
+            trips[f"{name}_held_out_s"] = held
     summary = {
         "n_trips_read": read["n_read"],
         "n_trips_used": int(len(trips)),
@@ -165,7 +170,7 @@ def _calibrate(net, inputs: TripInputs, config, executor: Executor) -> Calibrati
         "simulated_day": str(read["day"]) if config.pool == "none" else f"pooled ({config.pool})",
         "free_flow": error_stats(trips.free_flow_s.to_numpy(), problem.duration_s),
         "methods": methods,
-        **({"baselines": score_baselines(trips, config.seed)} if _baselines(config) else {}),
+        **({"baselines": baselines} if baselines else {}),
         "network": str(Path(net.path).resolve()),
         "config": config.as_dict(),
         "software": package_versions(),
@@ -263,23 +268,6 @@ def read_and_place(
         "day": day,
         "timings_s": timings,
     }
-
-
-def _baselines(config: CalibrationConfig) -> bool:
-    return config.baselines and config.folds >= 2
-
-
-def score_baselines(trips: pd.DataFrame, seed: int) -> dict:
-    """Each baseline's held-out error table (:mod:`.baselines`), its predictions added to
-    ``trips`` (``<name>_held_out_s``); a baseline whose library is missing says so."""
-    out = {}
-    for name, held in baseline_held_out_s(trips, seed).items():
-        if held is None:
-            out[name] = {"skipped": MISSING_LIBRARY}
-            continue
-        trips[f"{name}_held_out_s"] = held
-        out[name] = {"held_out": error_stats(held, trips.duration_s.to_numpy(float))}
-    return out
 
 
 def _evaluate(

@@ -22,7 +22,7 @@ from ..core.files import write_table, write_text_atomic
 from ..core.network import Network, load_network
 from ..core.weights import traveltime_matrix
 from ..core.zones import ZoneMap
-from .baselines import MISSING_LIBRARY, baseline_held_out_s
+from .baselines import score_baselines
 from .config import CalibrationConfig
 from .evaluation import assign_folds
 from .pipeline import TripInputs, read_and_place
@@ -109,12 +109,9 @@ def evaluate_weights(
     if config.baselines and folds >= 2:
         _, period = np.unique(trips.period_begin_s.to_numpy(), return_inverse=True)
         folded = trips.assign(period=period, fold=assign_folds(period, folds, config.seed))
-        for name, predicted in baseline_held_out_s(folded, config.seed).items():
-            if predicted is None:
-                baselines[name] = {"skipped": MISSING_LIBRARY}
-                continue
-            baselines[name] = {"held_out": score(predicted, recorded)}
-            parts.append(parts[0].assign(weights=name, predicted_s=predicted))
+        baselines, predicted = score_baselines(folded, config.seed, score)
+        for name, held in predicted.items():
+            parts.append(parts[0].assign(weights=name, predicted_s=held))
     summary = {
         "weights": scores,
         **({"baselines": baselines} if baselines else {}),

@@ -231,7 +231,7 @@ class _ForkedPool:
 
     def __init__(self, at: int, workers: int):
         self.at, self.workers, self.restarts = at, workers, 0
-        self.tasks: list[_Task] = []
+        self.tasks: dict[_Task, None] = {}  # unfinished, in the order sent
         self.pool = self._start()
 
     @classmethod
@@ -250,7 +250,7 @@ class _ForkedPool:
 
     def submit(self, item: Any) -> _Task:
         task = _Task(item, self.pool.submit(_call_forked, self.at, item))
-        self.tasks.append(task)
+        self.tasks[task] = None
         return task
 
     def result(self, task: _Task) -> Any:
@@ -260,7 +260,7 @@ class _ForkedPool:
             except BrokenProcessPool:
                 self._restart()
                 continue
-            self.tasks.remove(task)
+            del self.tasks[task]
             return out
 
     def first_done(self, tasks: list[_Task]) -> _Task:

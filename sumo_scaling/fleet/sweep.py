@@ -81,37 +81,32 @@ def _tune(tt: TravelTimes, base: SimulationConfig, inputs: SweepInputs) -> tuple
         return tuned_driving(net, inputs.requests, tt, base)
 
 
+def _simulate_run(run: SweepRun, inputs: SweepInputs, network: Network, out: Path, progress=False):
+    """One run's simulation on ``network``, its files written into ``out``."""
+    return simulate(
+        network,
+        inputs.requests,
+        inputs.route_matrix,
+        run.config,
+        run.traveltimes,
+        out,
+        progress=progress,
+        driving=run.driving,
+    )
+
+
 def _simulate_files(run: SweepRun, inputs: SweepInputs) -> tuple[dict, dict[str, bytes]]:
     """A run's KPIs and the name and bytes of every file it writes (for a worker without the
     caller's disk)."""
     with tempfile.TemporaryDirectory(prefix="sumo-scaling-run-") as work:
         net = inputs.local_network(Path(work))
-        out = Path(work) / "out"
-        res = simulate(
-            net,
-            inputs.requests,
-            inputs.route_matrix,
-            run.config,
-            run.traveltimes,
-            out,
-            driving=run.driving,
-        )
+        res = _simulate_run(run, inputs, net, Path(work) / "out")
         return res.kpis, {path.name: path.read_bytes() for path in res.written.values()}
 
 
 def _simulate_into(run: SweepRun, inputs: SweepInputs, out: Path, progress: bool) -> dict:
     """A run's KPIs, its files written into its directory under ``out``."""
-    res = simulate(
-        inputs.network,
-        inputs.requests,
-        inputs.route_matrix,
-        run.config,
-        run.traveltimes,
-        out / run.name,
-        progress=progress,
-        driving=run.driving,
-    )
-    return res.kpis
+    return _simulate_run(run, inputs, inputs.network, out / run.name, progress).kpis
 
 
 def run_sweep(
